@@ -1,0 +1,517 @@
+"""Frozen, hashable, validated configuration for every stage of the data path.
+
+Each stage has one dataclass; `Config` bundles them. Every field is checked on construction
+and a bad value raises `ValueError` naming the field, the value and the valid range. Configs
+are hashable, so they can be static arguments of `jax.jit`; they round-trip through JSON.
+
+Presets: `quick` (a 2-core CPU, minutes) and `paper` (one GPU).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import types
+import typing
+from collections.abc import Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Literal, TypeVar
+
+_C = TypeVar("_C")
+
+
+# ---------------------------------------------------------------------------- validation helpers
+
+
+def _fail(owner: str, name: str, value: Any, valid: str) -> None:
+    raise ValueError(f"{owner}.{name}={value!r} is invalid; expected {valid}")
+
+
+def _check_range(owner, name, value, lo=-math.inf, hi=math.inf, *, lo_open=False, hi_open=False):
+    """Checks lo <= value <= hi (or strict where open); value may be a number or a sequence."""
+    values = value if isinstance(value, tuple | list) else (value,)
+    for v in values:
+        if not isinstance(v, int | float) or isinstance(v, bool) or not math.isfinite(v):
+            _fail(owner, name, value, f"a finite number in {_interval(lo, hi, lo_open, hi_open)}")
+        below = v <= lo if lo_open else v < lo
+        above = v >= hi if hi_open else v > hi
+        if below or above:
+            _fail(owner, name, value, f"a value in {_interval(lo, hi, lo_open, hi_open)}")
+
+
+def _interval(lo, hi, lo_open, hi_open) -> str:
+    return f"{'(' if lo_open else '['}{lo}, {hi}{')' if hi_open else ']'}"
+
+
+def _check_pair(owner, name, value, lo=-math.inf, hi=math.inf, *, lo_open=False):
+    """A (low, high) range with low <= high, both inside [lo, hi]."""
+    if not (isinstance(value, tuple) and len(value) == 2):
+        _fail(owner, name, value, "a (low, high) pair")
+    _check_range(owner, name, value, lo, hi, lo_open=lo_open)
+    if value[0] > value[1]:
+        _fail(owner, name, value, "low <= high")
+
+
+def _check_vec(owner, name, value, n):
+    if not (isinstance(value, tuple) and len(value) == n):
+        _fail(owner, name, value, f"a tuple of {n} numbers")
+    _check_range(owner, name, value)
+
+
+def _check_choice(owner, name, value, choices):
+    if value not in choices:
+        _fail(owner, name, value, f"one of {sorted(choices)}")
+
+
+def _check_int(owner, name, value, lo=-math.inf, hi=math.inf):
+    if not isinstance(value, int) or isinstance(value, bool):
+        _fail(owner, name, value, f"an integer in [{lo}, {hi}]")
+    _check_range(owner, name, value, lo, hi)
+
+
+# ---------------------------------------------------------------------------- stage configs
+
+ObjectKind = Literal["box", "sphere", "capsule", "cylinder", "ellipsoid", "mesh"]
+# MJX 3.17 has no cylinder-box, cylinder-mesh or ellipsoid-box collision (MJX-NOTES.md); the
+# pusher finger is a capsule and the table a plane, so objects are limited to what collides.
+SUPPORTED_OBJECTS = ("box", "sphere", "capsule", "mesh")
+
+
+@dataclass(frozen=True)
+class ObjectConfig:
+    """One free object on the table, randomized per trajectory within the given ranges.
+
+    size_range: half-extents in metres. box: (sx, sy, sz) half sizes drawn per axis from the
+      range; sphere: radius; capsule: (radius, half-length) with the half-length drawn from
+      `size_range` scaled by `capsule_aspect`; mesh: a uniform scale applied to the mesh file's
+      vertices (a mesh's scale is fixed: low == high required, MJX precomputes its convex hull).
+    """
+
+    kind: str = "box"
+    size_range: tuple[float, float] = (0.03, 0.05)
+    capsule_aspect: float = 1.5
+    mass_range: tuple[float, float] = (0.1, 0.3)
+    friction_range: tuple[float, float] = (0.4, 0.8)
+    # Initial xy position (metres, table frame) and yaw (radians) ranges.
+    xy_range: tuple[float, float] = (-0.08, 0.08)
+    yaw_range: tuple[float, float] = (-math.pi, math.pi)
+    mesh_file: str | None = None
+    rgba: tuple[float, float, float, float] = (0.85, 0.35, 0.15, 1.0)
+
+    def __post_init__(self):
+        o = "ObjectConfig"
+        if self.kind not in SUPPORTED_OBJECTS:
+            if self.kind in ("cylinder", "ellipsoid"):
+                _fail(o, "kind", self.kind,
+                      f"one of {SUPPORTED_OBJECTS}: MJX cannot collide a {self.kind} with the "
+                      "box/mesh geoms of this scene")
+            _fail(o, "kind", self.kind, f"one of {SUPPORTED_OBJECTS}")
+        _check_pair(o, "size_range", self.size_range, 0.005, 0.5, lo_open=True)
+        _check_range(o, "capsule_aspect", self.capsule_aspect, 0.1, 10.0)
+        _check_pair(o, "mass_range", self.mass_range, 0.0, 100.0, lo_open=True)
+        _check_pair(o, "friction_range", self.friction_range, 0.0, 5.0, lo_open=True)
+        _check_pair(o, "xy_range", self.xy_range, -1.0, 1.0)
+        _check_pair(o, "yaw_range", self.yaw_range, -2 * math.pi, 2 * math.pi)
+        _check_vec(o, "rgba", self.rgba, 4)
+        _check_range(o, "rgba", self.rgba, 0.0, 1.0)
+        if self.kind == "mesh":
+            if not self.mesh_file:
+                _fail(o, "mesh_file", self.mesh_file, "a path to a mesh file when kind='mesh'")
+            if self.size_range[0] != self.size_range[1]:
+                _fail(o, "size_range", self.size_range,
+                      "low == high for a mesh (its scale cannot vary per trajectory)")
+        elif self.mesh_file is not None:
+            _fail(o, "mesh_file", self.mesh_file, "None unless kind='mesh'")
+
+
+@dataclass(frozen=True)
+class CameraConfig:
+    """The fixed RGB-D camera: its position, the point it looks at, vertical field of view."""
+
+    pos: tuple[float, float, float] = (0.45, -0.45, 0.55)
+    target: tuple[float, float, float] = (0.0, 0.0, 0.02)
+    fovy_deg: float = 45.0
+
+    def __post_init__(self):
+        _check_vec("CameraConfig", "pos", self.pos, 3)
+        _check_vec("CameraConfig", "target", self.target, 3)
+        _check_range("CameraConfig", "fovy_deg", self.fovy_deg, 1.0, 170.0)
+        if self.pos == self.target:
+            _fail("CameraConfig", "target", self.target, "a point different from pos")
+
+
+@dataclass(frozen=True)
+class ControlConfig:
+    """Control generators: a mix of smooth random (OU) and scripted approach-and-push.
+
+    p_scripted: probability that a trajectory is scripted approach-and-push (else OU).
+    ou_theta (1/s), ou_sigma: Ornstein-Uhlenbeck mean reversion and noise scale, in control units.
+    push_noise: std of the noise added to the scripted controls, in control units.
+    """
+
+    p_scripted: float = 0.7
+    ou_theta: float = 2.0
+    ou_sigma: float = 0.8
+    push_noise: float = 0.15
+    push_gain: float = 6.0
+
+    def __post_init__(self):
+        o = "ControlConfig"
+        _check_range(o, "p_scripted", self.p_scripted, 0.0, 1.0)
+        _check_range(o, "ou_theta", self.ou_theta, 0.0, 1e3)
+        _check_range(o, "ou_sigma", self.ou_sigma, 0.0, 10.0)
+        _check_range(o, "push_noise", self.push_noise, 0.0, 10.0)
+        _check_range(o, "push_gain", self.push_gain, 0.0, 1e3)
+
+
+@dataclass(frozen=True)
+class SimConfig:
+    """The MJX pusher scene and its rollouts.
+
+    timestep: physics step (s); frame_skip: physics steps per recorded frame (controls are held
+    constant between frames), so the frame interval is timestep * frame_skip.
+    contact_threshold: threshold (N) on the finger force-sensor magnitude with the no-contact
+    baseline removed; touch_threshold: threshold (N) of the fingertip touch sensor.
+    """
+
+    timestep: float = 0.005
+    frame_skip: int = 5
+    objects: tuple[ObjectConfig, ...] = (ObjectConfig(),)
+    camera: CameraConfig = CameraConfig()
+    control: ControlConfig = ControlConfig()
+    actuator_force: float = 8.0  # N per unit control on the slide joints
+    yaw_torque: float = 0.3  # N m per unit control
+    finger_torque: float = 0.15  # N m per unit control
+    finger_damping: float = 0.002  # N m s / rad, passive
+    solver_iterations: int = 4
+    ls_iterations: int = 8
+    contact_label: Literal["force", "touch"] = "force"
+    contact_threshold: float = 0.1
+    touch_threshold: float = 0.01
+    workspace_radius: float = 0.35  # an object farther than this from the centre is "off the table"
+
+    def __post_init__(self):
+        o = "SimConfig"
+        _check_range(o, "timestep", self.timestep, 1e-4, 0.05)
+        _check_int(o, "frame_skip", self.frame_skip, 1, 1000)
+        if not (isinstance(self.objects, tuple) and self.objects
+                and all(isinstance(x, ObjectConfig) for x in self.objects)):
+            _fail(o, "objects", self.objects, "a non-empty tuple of ObjectConfig")
+        if len(self.objects) > 4:
+            _fail(o, "objects", f"{len(self.objects)} objects", "at most 4 objects")
+        _check_range(o, "actuator_force", self.actuator_force, 0.0, 200.0, lo_open=True)
+        _check_range(o, "yaw_torque", self.yaw_torque, 0.0, 20.0, lo_open=True)
+        _check_range(o, "finger_torque", self.finger_torque, 0.0, 5.0, lo_open=True)
+        _check_range(o, "finger_damping", self.finger_damping, 0.0, 1.0)
+        _check_int(o, "solver_iterations", self.solver_iterations, 1, 100)
+        _check_int(o, "ls_iterations", self.ls_iterations, 1, 100)
+        _check_choice(o, "contact_label", self.contact_label, {"force", "touch"})
+        _check_range(o, "contact_threshold", self.contact_threshold, 0.0, 100.0, lo_open=True)
+        _check_range(o, "touch_threshold", self.touch_threshold, 0.0, 100.0, lo_open=True)
+        _check_range(o, "workspace_radius", self.workspace_radius, 0.05, 5.0)
+
+    @property
+    def frame_dt(self) -> float:
+        """Seconds between recorded frames."""
+        return self.timestep * self.frame_skip
+
+
+CHANNELS = ("rgb", "depth")
+
+
+@dataclass(frozen=True)
+class RenderConfig:
+    """Image size, channels and the renderer's memory bound.
+
+    chunk: frames rasterized per vmapped call (bounds memory for large batches).
+    light_dir: direction *towards* the light, world frame (normalised on use).
+    """
+
+    width: int = 64
+    height: int = 64
+    channels: tuple[str, ...] = ("rgb", "depth")
+    chunk: int = 4096
+    light_dir: tuple[float, float, float] = (0.3, -0.4, 1.0)
+    ambient: float = 0.3
+    sphere_subdivisions: int = 2
+    capsule_segments: int = 16
+    table_half_extent: float = 0.6
+    table_checker: float = 0.05  # checkerboard square (m) so motion is visible in RGB
+
+    def __post_init__(self):
+        o = "RenderConfig"
+        _check_int(o, "width", self.width, 8, 4096)
+        _check_int(o, "height", self.height, 8, 4096)
+        if not (isinstance(self.channels, tuple) and self.channels):
+            _fail(o, "channels", self.channels, f"a non-empty tuple from {CHANNELS}")
+        for ch in self.channels:
+            if ch not in CHANNELS:
+                _fail(o, "channels", self.channels, f"channel names from {CHANNELS}")
+        if len(set(self.channels)) != len(self.channels):
+            _fail(o, "channels", self.channels, "no repeated channel")
+        _check_int(o, "chunk", self.chunk, 1, 1 << 24)
+        _check_vec(o, "light_dir", self.light_dir, 3)
+        if all(v == 0 for v in self.light_dir):
+            _fail(o, "light_dir", self.light_dir, "a non-zero vector")
+        _check_range(o, "ambient", self.ambient, 0.0, 1.0)
+        _check_int(o, "sphere_subdivisions", self.sphere_subdivisions, 0, 5)
+        _check_int(o, "capsule_segments", self.capsule_segments, 4, 128)
+        _check_range(o, "table_half_extent", self.table_half_extent, 0.05, 10.0)
+        _check_range(o, "table_checker", self.table_checker, 1e-3, 10.0)
+
+    @property
+    def n_channels(self) -> int:
+        """Image channels: 3 for rgb, 1 for depth."""
+        return sum(3 if c == "rgb" else 1 for c in self.channels)
+
+
+@dataclass(frozen=True)
+class DataConfig:
+    """Training windows: K input frames ending at t, then H future times.
+
+    stride: frames between consecutive window times (and between the K input frames).
+    """
+
+    n_traj: int = 64
+    n_frames: int = 40
+    K: int = 3
+    H: int = 8
+    stride: int = 1
+    batch_size: int = 32
+    shard_traj: int = 16  # trajectories per on-disk shard
+
+    def __post_init__(self):
+        o = "DataConfig"
+        _check_int(o, "n_traj", self.n_traj, 1, 1 << 24)
+        _check_int(o, "n_frames", self.n_frames, 2, 1 << 20)
+        _check_int(o, "K", self.K, 3, 64)
+        _check_int(o, "H", self.H, 1, 4096)
+        _check_int(o, "stride", self.stride, 1, 1000)
+        _check_int(o, "batch_size", self.batch_size, 1, 1 << 20)
+        _check_int(o, "shard_traj", self.shard_traj, 1, 1 << 20)
+        need = (self.K - 1 + self.H) * self.stride + 1
+        if self.n_frames < need:
+            _fail(o, "n_frames", self.n_frames,
+                  f">= (K - 1 + H) * stride + 1 = {need} so that one window fits")
+
+    @property
+    def window_frames(self) -> int:
+        """Frames spanned by one window (K inputs and H future times)."""
+        return (self.K - 1 + self.H) * self.stride + 1
+
+
+@dataclass(frozen=True)
+class ODEConfig:
+    """The latent ODE solver (contactjax.ode)."""
+
+    method: Literal["dopri5", "rk4"] = "dopri5"
+    adjoint: Literal["backsolve", "checkpoint", "direct"] = "checkpoint"
+    rtol: float = 1e-4
+    atol: float = 1e-5
+    max_steps: int = 256
+    rk4_substeps: int = 2  # RK4 steps per save interval
+
+    def __post_init__(self):
+        o = "ODEConfig"
+        _check_choice(o, "method", self.method, {"dopri5", "rk4"})
+        _check_choice(o, "adjoint", self.adjoint, {"backsolve", "checkpoint", "direct"})
+        _check_range(o, "rtol", self.rtol, 0.0, 1.0, lo_open=True)
+        _check_range(o, "atol", self.atol, 0.0, 1.0, lo_open=True)
+        _check_int(o, "max_steps", self.max_steps, 1, 1 << 20)
+        _check_int(o, "rk4_substeps", self.rk4_substeps, 1, 1 << 10)
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    """Autoencoder, contact classifier and latent dynamics (residual or black-box)."""
+
+    kind: Literal["residual", "blackbox"] = "residual"
+    latent_dim: int = 8  # size of each of x_m and x_e
+    enc_channels: tuple[int, ...] = (16, 32, 64)
+    dec_channels: tuple[int, ...] = (64, 32, 16)
+    mlp_width: int = 64
+    mlp_depth: int = 2
+    classifier_width: int = 64
+    blackbox_width: int = 0  # 0: chosen to match the residual model's parameter count
+    hard_gate: bool = False  # evaluation only: gate with 1{c_hat > 0.5}
+
+    def __post_init__(self):
+        o = "ModelConfig"
+        _check_choice(o, "kind", self.kind, {"residual", "blackbox"})
+        _check_int(o, "latent_dim", self.latent_dim, 1, 4096)
+        for name in ("enc_channels", "dec_channels"):
+            v = getattr(self, name)
+            if not (isinstance(v, tuple) and v and all(isinstance(c, int) and c > 0 for c in v)):
+                _fail(o, name, v, "a non-empty tuple of positive ints")
+        _check_int(o, "mlp_width", self.mlp_width, 1, 1 << 16)
+        _check_int(o, "mlp_depth", self.mlp_depth, 1, 64)
+        _check_int(o, "classifier_width", self.classifier_width, 1, 1 << 16)
+        _check_int(o, "blackbox_width", self.blackbox_width, 0, 1 << 16)
+
+
+@dataclass(frozen=True)
+class LossWeights:
+    """Per-term weights of equation 20 (all 1 in the proposal)."""
+
+    mask_m: float = 1.0
+    mask_e: float = 1.0
+    flow_m: float = 1.0
+    flow_e: float = 1.0
+    contact: float = 1.0
+    dynamics: float = 1.0
+
+    def __post_init__(self):
+        for f in dataclasses.fields(self):
+            _check_range("LossWeights", f.name, getattr(self, f.name), 0.0, 1e6)
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Optimisation, logging and checkpoint cadence."""
+
+    steps: int = 2000
+    lr: float = 1e-3
+    warmup_steps: int = 100
+    weight_decay: float = 1e-4
+    clip_norm: float = 1.0
+    steps_per_call: int = 50  # train steps fused into one jitted lax.scan
+    eval_every: int = 500
+    checkpoint_every: int = 500
+    seed: int = 0
+    loss_weights: LossWeights = LossWeights()
+
+    def __post_init__(self):
+        o = "TrainConfig"
+        _check_int(o, "steps", self.steps, 1, 1 << 30)
+        _check_range(o, "lr", self.lr, 0.0, 10.0, lo_open=True)
+        _check_int(o, "warmup_steps", self.warmup_steps, 0, 1 << 30)
+        _check_range(o, "weight_decay", self.weight_decay, 0.0, 10.0)
+        _check_range(o, "clip_norm", self.clip_norm, 0.0, 1e6, lo_open=True)
+        _check_int(o, "steps_per_call", self.steps_per_call, 1, 1 << 20)
+        _check_int(o, "eval_every", self.eval_every, 1, 1 << 30)
+        _check_int(o, "checkpoint_every", self.checkpoint_every, 1, 1 << 30)
+        _check_int(o, "seed", self.seed, 0, 2**31 - 1)
+
+
+@dataclass(frozen=True)
+class Config:
+    """Everything a run needs, one frozen tree."""
+
+    sim: SimConfig = SimConfig()
+    render: RenderConfig = RenderConfig()
+    data: DataConfig = DataConfig()
+    ode: ODEConfig = ODEConfig()
+    model: ModelConfig = ModelConfig()
+    train: TrainConfig = TrainConfig()
+
+    def replace(self, **changes: Any) -> Config:
+        """A copy with whole stage configs replaced, e.g. `cfg.replace(sim=...)`."""
+        return dataclasses.replace(self, **changes)
+
+    def to_json(self) -> str:
+        return json.dumps(to_dict(self), indent=2, sort_keys=True)
+
+    @classmethod
+    def from_json(cls, text: str) -> Config:
+        return from_dict(cls, json.loads(text))
+
+    def save(self, path: str | Path) -> None:
+        Path(path).write_text(self.to_json())
+
+    @classmethod
+    def load(cls, path: str | Path) -> Config:
+        return cls.from_json(Path(path).read_text())
+
+
+# ---------------------------------------------------------------------------- JSON round trip
+
+
+def to_dict(cfg: Any) -> dict[str, Any]:
+    """A JSON-ready dict of a (nested) config dataclass."""
+    out = {}
+    for f in dataclasses.fields(cfg):
+        out[f.name] = _encode(getattr(cfg, f.name))
+    return out
+
+
+def _encode(v):
+    if dataclasses.is_dataclass(v):
+        return to_dict(v)
+    if isinstance(v, tuple):
+        return [_encode(x) for x in v]
+    return v
+
+
+def from_dict(cls: type[_C], data: Mapping[str, Any]) -> _C:
+    """Builds config `cls` from a dict made by `to_dict`; unknown keys raise ValueError."""
+    if not isinstance(data, Mapping):
+        raise ValueError(f"{cls.__name__}: expected a JSON object, got {type(data).__name__}")
+    hints = typing.get_type_hints(cls)
+    names = {f.name for f in dataclasses.fields(cls)}
+    unknown = set(data) - names
+    if unknown:
+        raise ValueError(f"{cls.__name__}: unknown field(s) {sorted(unknown)}; "
+                         f"valid fields are {sorted(names)}")
+    kwargs = {k: _decode(hints[k], v) for k, v in data.items()}
+    return cls(**kwargs)
+
+
+def _decode(tp, v):
+    origin = typing.get_origin(tp)
+    if dataclasses.is_dataclass(tp):
+        return from_dict(tp, v)
+    if origin is tuple:
+        args = typing.get_args(tp)
+        if len(args) == 2 and args[1] is Ellipsis:
+            return tuple(_decode(args[0], x) for x in v)
+        return tuple(_decode(a, x) for a, x in zip(args, v, strict=False)) if isinstance(
+            v, list) else v
+    if origin in (typing.Union, types.UnionType):
+        for a in typing.get_args(tp):
+            if a is type(None) and v is None:
+                return None
+        return v
+    if tp is float and isinstance(v, int) and not isinstance(v, bool):
+        return float(v)
+    return v
+
+
+# ---------------------------------------------------------------------------- presets
+
+
+def _quick() -> Config:
+    return Config(
+        data=DataConfig(n_traj=32, n_frames=40, K=3, H=8, batch_size=16, shard_traj=16),
+        render=RenderConfig(width=64, height=64, chunk=256),
+        train=TrainConfig(steps=300, steps_per_call=25, eval_every=100, checkpoint_every=100),
+    )
+
+
+def _paper() -> Config:
+    return Config(
+        data=DataConfig(n_traj=4096, n_frames=100, K=3, H=40, batch_size=256, shard_traj=256),
+        render=RenderConfig(width=64, height=64, chunk=8192),
+        model=ModelConfig(latent_dim=16, enc_channels=(32, 64, 128), dec_channels=(128, 64, 32),
+                          mlp_width=128, mlp_depth=2, classifier_width=128),
+        train=TrainConfig(steps=20000, steps_per_call=100, eval_every=1000,
+                          checkpoint_every=1000),
+    )
+
+
+PRESETS = {"quick": _quick, "paper": _paper}
+
+
+def preset(name: str) -> Config:
+    """The named preset: 'quick' (2-core CPU) or 'paper' (one GPU)."""
+    if name not in PRESETS:
+        raise ValueError(f"preset={name!r} is unknown; expected one of {sorted(PRESETS)}")
+    return PRESETS[name]()
+
+
+__all__ = [
+    "CameraConfig", "Config", "ControlConfig", "DataConfig", "LossWeights", "ModelConfig",
+    "ODEConfig", "ObjectConfig", "PRESETS", "RenderConfig", "SimConfig", "TrainConfig",
+    "from_dict", "preset", "to_dict",
+]
