@@ -1,0 +1,1 @@
+"""contactjax.perception"""
