@@ -1,0 +1,150 @@
+"""Shared benchmark plumbing: timing, environment facts, the table and the JSON file.
+
+Every `benchmarks/bench_*.py` script exposes `main(argv=None) -> dict` and a command line
+`python benchmarks/bench_X.py [--size small|full] [--out FILE]`; the dict it returns (and writes)
+has the schema of `report()`: {"benchmark", "env", "rows": [{column: value}], "notes"}.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import platform
+import statistics
+import time
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+
+def parser(description: str) -> argparse.ArgumentParser:
+    """The common command line of every benchmark script."""
+    p = argparse.ArgumentParser(description=description)
+    p.add_argument("--size", choices=("small", "full"), default=None,
+                   help="problem sizes: small (CPU, seconds) or full (the issue's sizes); "
+                        "default: full on GPU, small on CPU")
+    p.add_argument("--out", type=Path, default=None, help="write the JSON report here")
+    return p
+
+
+def resolve_size(size: str | None) -> str:
+    """'full' on an accelerator, 'small' on CPU, unless asked."""
+    if size is not None:
+        return size
+    import jax
+
+    return "small" if jax.default_backend() == "cpu" else "full"
+
+
+def env() -> dict[str, Any]:
+    """Device and versions, printed with every table."""
+    import jax
+
+    info: dict[str, Any] = {
+        "date": time.strftime("%Y-%m-%d"),
+        "backend": jax.default_backend(),
+        "device": jax.devices()[0].device_kind,
+        "n_devices": jax.device_count(),
+        "jax": jax.__version__,
+        "python": platform.python_version(),
+        "host_cpus": _cpu_count(),
+    }
+    try:
+        import mujoco
+
+        info["mujoco"] = mujoco.__version__
+    except ImportError:  # pragma: no cover - mujoco is a dependency
+        pass
+    return info
+
+
+def _cpu_count() -> int:
+    import os
+
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # pragma: no cover - non-Linux
+        return os.cpu_count() or 1
+
+
+def block(x: Any) -> Any:
+    """Waits for every array in a pytree."""
+    import jax
+
+    return jax.block_until_ready(x)
+
+
+def time_fn(fn: Callable[[], Any], *, repeats: int = 10, warmup: int = 2,
+            min_time: float = 0.0) -> dict[str, float]:
+    """Median wall time of `fn()` (which must block), after warm-up calls.
+
+    Repeats at least `repeats` times and until `min_time` seconds have been spent.
+    """
+    for _ in range(warmup):
+        fn()
+    times: list[float] = []
+    start = time.perf_counter()
+    while len(times) < repeats or time.perf_counter() - start < min_time:
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+    return {"median_s": statistics.median(times), "min_s": min(times), "n": len(times)}
+
+
+def compile_time(jitted: Callable, *args: Any, **kwargs: Any) -> tuple[Callable, float]:
+    """Lowers and compiles `jitted` for these arguments; returns (compiled, seconds)."""
+    t0 = time.perf_counter()
+    compiled = jitted.lower(*args, **kwargs).compile()
+    return compiled, time.perf_counter() - t0
+
+
+def peak_memory_bytes() -> int | None:
+    """Peak device memory in bytes where the backend reports it (GPU), else None."""
+    import jax
+
+    stats = jax.devices()[0].memory_stats()
+    if not stats:
+        return None
+    return int(stats.get("peak_bytes_in_use", 0)) or None
+
+
+def fmt(v: Any) -> str:
+    if isinstance(v, float):
+        if v == 0 or not math.isfinite(v):
+            return str(v)
+        a = abs(v)
+        if a >= 1e5 or a < 1e-3:
+            return f"{v:.3g}"
+        return f"{v:.4g}"
+    return str(v)
+
+
+def table(rows: Sequence[dict[str, Any]], columns: Sequence[str] | None = None) -> str:
+    """A plain-text table of dict rows."""
+    if not rows:
+        return "(no rows)"
+    cols = list(columns) if columns else list(dict.fromkeys(k for r in rows for k in r))
+    cells = [[fmt(r.get(c, "")) for c in cols] for r in rows]
+    widths = [max(len(c), *(len(row[i]) for row in cells)) for i, c in enumerate(cols)]
+    line = "  ".join(c.ljust(w) for c, w in zip(cols, widths, strict=True))
+    sep = "  ".join("-" * w for w in widths)
+    body = ["  ".join(x.ljust(w) for x, w in zip(row, widths, strict=True)) for row in cells]
+    return "\n".join([line, sep, *body])
+
+
+def report(name: str, rows: list[dict[str, Any]], out: Path | None, *,
+           notes: Sequence[str] = (), columns: Sequence[str] | None = None) -> dict[str, Any]:
+    """Prints the table with the environment line and writes the JSON report if asked."""
+    result = {"benchmark": name, "env": env(), "rows": rows, "notes": list(notes)}
+    e = result["env"]
+    print(f"\n== {name} | {e['device']} ({e['backend']}, {e['n_devices']} dev) | jax {e['jax']}"
+          f"{' | mujoco ' + e['mujoco'] if 'mujoco' in e else ''} | {e['date']}")
+    print(table(rows, columns))
+    for n in notes:
+        print(f"  note: {n}")
+    if out is not None:
+        out = Path(out)
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(json.dumps(result, indent=2, default=str))
+    return result
