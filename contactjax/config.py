@@ -280,11 +280,15 @@ class DataConfig:
     H: int = 8
     stride: int = 1
     batch_size: int = 32
-    shard_traj: int = 16  # trajectories per on-disk shard
+    shard_traj: int = 16  # trajectories per on-disk shard (and per on-device sim+render chunk)
+    eval_traj: int = 8  # held-out trajectories, simulated from a key independent of training's
+    seed: int = 0  # the dataset's key: jax.random.key(seed) (on disk and `make_pools`)
 
     def __post_init__(self):
         o = "DataConfig"
         _check_int(o, "n_traj", self.n_traj, 1, 1 << 24)
+        _check_int(o, "eval_traj", self.eval_traj, 0, 1 << 24)
+        _check_int(o, "seed", self.seed, 0, 2**31 - 1)
         _check_int(o, "n_frames", self.n_frames, 2, 1 << 20)
         _check_int(o, "K", self.K, 3, 64)
         _check_int(o, "H", self.H, 1, 4096)
@@ -336,10 +340,26 @@ class ModelConfig:
     classifier_width: int = 64
     blackbox_width: int = 0  # 0: chosen to match the residual model's parameter count
     hard_gate: bool = False  # evaluation only: gate with 1{c_hat > 0.5}
+    control_dim: int = 5  # size of u (the pusher's 5 actuators)
+    # Encoder input normalisation: rgb in [0, 1] -> 2 rgb - 1; depth (m) -> (d - centre) / scale.
+    depth_center: float = 0.8
+    depth_scale: float = 0.25
+    # Gradient of L^d through the gate c_hat inside the vector field: "full" or "stop".
+    gate_grad: Literal["full", "stop"] = "full"
+    # L^d target: "grad" (the proposal) or "stop" (stop_gradient on the encoder's target).
+    rollout_target: Literal["grad", "stop"] = "grad"
+    # L^d scale: "none" (the proposal) or "variance" (divided by the targets' variance).
+    rollout_scale: Literal["none", "variance"] = "none"
 
     def __post_init__(self):
         o = "ModelConfig"
         _check_choice(o, "kind", self.kind, {"residual", "blackbox"})
+        _check_int(o, "control_dim", self.control_dim, 1, 1 << 16)
+        _check_range(o, "depth_center", self.depth_center, -1e3, 1e3)
+        _check_range(o, "depth_scale", self.depth_scale, 0.0, 1e3, lo_open=True)
+        _check_choice(o, "gate_grad", self.gate_grad, {"full", "stop"})
+        _check_choice(o, "rollout_target", self.rollout_target, {"grad", "stop"})
+        _check_choice(o, "rollout_scale", self.rollout_scale, {"none", "variance"})
         _check_int(o, "latent_dim", self.latent_dim, 1, 4096)
         for name in ("enc_channels", "dec_channels"):
             v = getattr(self, name)
