@@ -1,0 +1,143 @@
+"""Dynamics (eq. 11), classifier, black box: against an independent numpy MLP, counts, gradients."""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from jax import enable_x64
+
+from contactjax.config import ModelConfig
+from contactjax.model import dynamics
+
+CFG = ModelConfig(latent_dim=4, enc_channels=(4, 8), dec_channels=(8, 4), mlp_width=16,
+                  mlp_depth=2, classifier_width=8)
+
+
+def _np_mlp(p, x):
+    """Independent float64 numpy tanh MLP."""
+    layers = p["layers"]
+    for layer in layers[:-1]:
+        x = np.tanh(x @ np.asarray(layer["w"], np.float64) + np.asarray(layer["b"], np.float64))
+    return x @ np.asarray(layers[-1]["w"], np.float64) + np.asarray(layers[-1]["b"], np.float64)
+
+
+def _n_leaves(tree):
+    return sum(int(np.size(v)) for v in jax.tree_util.tree_leaves(tree))
+
+
+@pytest.fixture(scope="module")
+def setup():
+    params = dynamics.init_dynamics(jax.random.PRNGKey(0), CFG)
+    kx, ku = jax.random.split(jax.random.PRNGKey(1))
+    x = jax.random.normal(kx, (3, 2 * CFG.latent_dim))
+    u = jax.random.uniform(ku, (3, CFG.control_dim), minval=-1, maxval=1)
+    return params, np.asarray(x, np.float64), np.asarray(u, np.float64)
+
+
+def _with_gate_bias(params, bias):
+    p = jax.tree_util.tree_map(lambda a: a, params)
+    p["classifier"]["layers"][-1]["b"] = jnp.full((1,), bias)
+    return p
+
+
+def _np_residual(params, x, u, c):
+    d = CFG.latent_dim
+    xm, xe = x[:, :d], x[:, d:]
+    xu = np.concatenate([x, u], -1)
+    dxm = _np_mlp(params["f_m"], np.concatenate([xm, u], -1)) + c * _np_mlp(params["r_m"], xu)
+    dxe = _np_mlp(params["f_e"], xe) + c * _np_mlp(params["r_e"], xu)
+    return np.concatenate([dxm, dxe], -1)
+
+
+def test_gate_off_reduces_to_canonical_dynamics(setup):
+    params, x, u = setup
+    p0 = _with_gate_bias(params, -1e4)
+    assert np.all(np.asarray(jax.nn.sigmoid(dynamics.contact_logits(p0, CFG, x))) == 0.0)
+    got = dynamics.vector_field(p0, CFG, jnp.asarray(x, jnp.float32), jnp.asarray(u, jnp.float32))
+    np.testing.assert_allclose(got, _np_residual(params, x, u, 0.0), rtol=1e-4, atol=1e-5)
+    # and the residual is really there: gate on gives f + r, different from f
+    p1 = _with_gate_bias(params, 1e4)
+    got1 = dynamics.vector_field(p1, CFG, jnp.asarray(x, jnp.float32), jnp.asarray(u, jnp.float32))
+    np.testing.assert_allclose(got1, _np_residual(params, x, u, 1.0), rtol=1e-4, atol=1e-5)
+    assert np.max(np.abs(np.asarray(got1) - np.asarray(got))) > 1e-3
+
+
+def test_soft_and_hard_gate_match_numpy(setup):
+    params, x, u = setup
+    c = 1 / (1 + np.exp(-_np_mlp(params["classifier"], x)))  # [3, 1]
+    xf, uf = jnp.asarray(x, jnp.float32), jnp.asarray(u, jnp.float32)
+    np.testing.assert_allclose(dynamics.vector_field(params, CFG, xf, uf),
+                               _np_residual(params, x, u, c), rtol=1e-4, atol=1e-5)
+    hard = dynamics.vector_field(params, CFG, xf, uf, hard_gate=True)
+    np.testing.assert_allclose(hard, _np_residual(params, x, u, (c > 0.5).astype(float)),
+                               rtol=1e-4, atol=1e-5)
+    cfg_hard = dataclasses.replace(CFG, hard_gate=True)
+    np.testing.assert_allclose(dynamics.vector_field(params, cfg_hard, xf, uf), hard)
+
+
+def test_blackbox_matches_numpy_and_broadcasts_u(setup):
+    _, x, u = setup
+    cfg = dataclasses.replace(CFG, kind="blackbox")
+    params = dynamics.init_dynamics(jax.random.PRNGKey(2), cfg)
+    got = dynamics.vector_field(params, cfg, jnp.asarray(x, jnp.float32),
+                                jnp.asarray(u[0], jnp.float32))
+    want = _np_mlp(params["f"], np.concatenate([x, np.broadcast_to(u[0], u.shape)], -1))
+    np.testing.assert_allclose(got, want, rtol=1e-4, atol=1e-5)
+    assert got.shape == x.shape
+
+
+@pytest.mark.parametrize("cfg", [CFG, ModelConfig(), ModelConfig(mlp_depth=1, latent_dim=6),
+                                 ModelConfig(latent_dim=16, mlp_width=128, mlp_depth=3)])
+def test_param_counts_match_and_blackbox_is_matched(cfg):
+    counts = dynamics.param_counts(cfg)
+    res = dynamics.init_dynamics(jax.random.PRNGKey(0), dataclasses.replace(cfg, kind="residual"))
+    bb = dynamics.init_dynamics(jax.random.PRNGKey(0), dataclasses.replace(cfg, kind="blackbox"))
+    assert _n_leaves(res) == counts["residual_vector_field"]
+    assert _n_leaves(res["classifier"]) == counts["classifier"]
+    assert _n_leaves(bb["f"]) == counts["blackbox_vector_field"]
+    rel = abs(counts["blackbox_vector_field"] / counts["residual_vector_field"] - 1)
+    assert rel < 0.03, counts
+    # explicit width wins
+    assert dynamics.blackbox_width(dataclasses.replace(cfg, blackbox_width=7)) == 7
+
+
+def test_directional_derivative_float64(setup):
+    params, x, u = setup
+    with enable_x64():
+        p64 = jax.tree_util.tree_map(lambda a: jnp.asarray(a, jnp.float64), params)
+        x64, u64 = jnp.asarray(x), jnp.asarray(u)
+        w = jnp.asarray(np.random.default_rng(0).normal(size=x.shape))
+
+        def scalar(p, x):
+            return jnp.sum(w * dynamics.vector_field(p, CFG, x, u64))
+
+        gp, gx = jax.grad(scalar, argnums=(0, 1))(p64, x64)
+        v = jax.tree_util.tree_map(lambda a: jnp.asarray(
+            np.random.default_rng(a.size).normal(size=a.shape)), p64)
+        vx = jnp.asarray(np.random.default_rng(1).normal(size=x.shape))
+        eps = 1e-6
+        plus = scalar(jax.tree_util.tree_map(lambda a, b: a + eps * b, p64, v), x64 + eps * vx)
+        minus = scalar(jax.tree_util.tree_map(lambda a, b: a - eps * b, p64, v), x64 - eps * vx)
+        fd = (plus - minus) / (2 * eps)
+        ad = sum(jnp.vdot(a, b) for a, b in zip(jax.tree_util.tree_leaves(gp),
+                                                 jax.tree_util.tree_leaves(v), strict=True))
+        ad = ad + jnp.vdot(gx, vx)
+        np.testing.assert_allclose(float(ad), float(fd), rtol=1e-6)
+
+
+def test_gate_grad_stop_blocks_classifier_gradient(setup):
+    params, x, u = setup
+    xf, uf = jnp.asarray(x, jnp.float32), jnp.asarray(u, jnp.float32)
+
+    def loss(p, cfg):
+        return jnp.sum(dynamics.vector_field(p, cfg, xf, uf) ** 2)
+
+    g_full = jax.grad(loss)(params, CFG)
+    g_stop = jax.grad(loss)(params, dataclasses.replace(CFG, gate_grad="stop"))
+    norm = lambda t: sum(float(jnp.sum(a * a)) for a in jax.tree_util.tree_leaves(t))
+    assert norm(g_full["classifier"]) > 1e-8
+    assert norm(g_stop["classifier"]) == 0.0
+    np.testing.assert_allclose(g_stop["r_m"]["layers"][0]["w"], g_full["r_m"]["layers"][0]["w"],
+                               rtol=1e-5, atol=1e-7)
