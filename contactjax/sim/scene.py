@@ -99,3 +99,350 @@ def describe_geoms(model: mujoco.MjModel, role: np.ndarray,
         mesh_vertices=tuple(verts),
         mesh_faces=tuple(faces),
     )
+
+
+# ---------------------------------------------------------------------------- the pusher scene
+
+# Fixed geometry of the manipulator (metres, kilograms). The pusher hovers at PUSHER_HEIGHT; the
+# finger hangs from its underside, so the fingertip clears the table by about 2 cm at rest and
+# meets any object (objects are at least 1 cm tall by ObjectConfig's bounds, 6 cm by default).
+PUSHER_HEIGHT = 0.17
+PUSHER_HALF = (0.025, 0.025, 0.012)
+PUSHER_MASS = 0.3
+FINGER_LENGTH = 0.12
+FINGER_RADIUS = 0.01
+FINGER_MASS = 0.05
+FINGER_RANGE = 2.2  # rad: the hinge limit keeps the finger from swinging through the pusher
+TOUCH_RADIUS = 0.016  # touch-sensor site around the fingertip (> FINGER_RADIUS)
+# Centring springs on the slides: full control holds the pusher XY_REACH from the centre in x/y
+# and Z_REACH in z, so random controls keep everything inside the camera's view.
+XY_REACH = 0.2
+Z_REACH = 0.02
+SLIDE_ARMATURE = 0.01
+YAW_DAMPING = 0.1
+YAW_ARMATURE = 0.002
+FINGER_ARMATURE = 1e-4
+TABLE_HALF = 0.6
+# The reference pose qpos0 puts the objects clear of the finger at x = REF_X, stacked REF_DZ apart
+# (a valid pose for mj_setConst; rollouts place every object on the table).
+REF_X = 0.15
+REF_DZ = 0.12
+# Collision bits: table 1, finger 2, objects 3 (collide with both). Finger-table pairs are
+# excluded (the fingertip cannot reach the table), the pusher box is visual only.
+_BITS = {"table": (1, 1), "finger": (2, 2), "object": (3, 3), "visual": (0, 0)}
+
+ACTUATORS = ("x", "y", "z", "yaw", "finger")
+N_CTRL = len(ACTUATORS)
+
+_MESH_KIND = "mesh"
+
+
+@dataclass(frozen=True, eq=False)
+class Scene:
+    """A compiled pusher scene and the ids the rest of contactjax needs.
+
+    Fields:
+      model: the compiled MjModel (nominal object sizes; rollouts randomize them per trajectory).
+      geoms: GeomInfo with roles TABLE / MANIPULATOR / OBJECT and object indices.
+      config: the SimConfig it was built from.
+      camera_name: name of the fixed camera ("main").
+      xml: the MJCF text (mesh vertices inlined), for reproducibility and debugging.
+      pusher_body, finger_body: body ids.
+      object_bodies: [n_obj] body ids; object_geoms: [n_obj] geom ids.
+      object_qpos_adr: [n_obj] qpos address of each free joint (pos xyz then quat wxyz).
+      object_dof_adr: [n_obj] dof address of each free joint.
+      pusher_qpos_adr: qpos addresses of the x, y, z, yaw joints; finger_qpos_adr: the finger hinge.
+      force_adr, torque_adr, touch_adr: sensordata addresses (force/torque are 3 wide).
+      finger_site: site id of the force/torque site at the finger's attachment.
+      finger_geom: geom id of the finger capsule.
+      slide_stiffness: (kx, ky, kz) N/m of the centring springs, needed by the scripted controller.
+      object_mesh_inertia: [n_obj, 3] principal inertia per unit mass of mesh objects (0 otherwise).
+      object_mesh_rbound: [n_obj] bounding radius of mesh objects (0 otherwise).
+    """
+
+    model: mujoco.MjModel
+    geoms: GeomInfo
+    config: object
+    camera_name: str
+    xml: str
+    pusher_body: int
+    finger_body: int
+    object_bodies: np.ndarray
+    object_geoms: np.ndarray
+    object_qpos_adr: np.ndarray
+    object_dof_adr: np.ndarray
+    pusher_qpos_adr: np.ndarray
+    finger_qpos_adr: int
+    force_adr: int
+    torque_adr: int
+    touch_adr: int
+    finger_site: int
+    finger_geom: int
+    slide_stiffness: tuple[float, float, float]
+    object_mesh_inertia: np.ndarray
+    object_mesh_rbound: np.ndarray
+
+    @property
+    def n_objects(self) -> int:
+        return int(self.object_bodies.shape[0])
+
+
+def look_at_xyaxes(pos, target) -> np.ndarray:
+    """MuJoCo camera `xyaxes` (6 numbers) for a camera at `pos` looking at `target`, z up.
+
+    MuJoCo cameras look along their frame's -z with +y up in the image, so z_cam = -forward,
+    x_cam = forward x up (image right), y_cam = z_cam x x_cam.
+
+    Raises:
+      ValueError: if pos == target.
+    """
+    pos = np.asarray(pos, np.float64)
+    fwd = np.asarray(target, np.float64) - pos
+    n = np.linalg.norm(fwd)
+    if n == 0:
+        raise ValueError(f"target: must differ from pos, both are {pos.tolist()}")
+    fwd /= n
+    up = np.array([0.0, 0.0, 1.0])
+    if abs(fwd @ up) > 0.999:  # looking straight down/up: use world y as the image's up
+        up = np.array([0.0, 1.0, 0.0])
+    x = np.cross(fwd, up)
+    x /= np.linalg.norm(x)
+    y = np.cross(-fwd, x)
+    return np.concatenate([x, y])
+
+
+def _fmt(v) -> str:
+    return " ".join(f"{float(x):.9g}" for x in np.ravel(v))
+
+
+def _load_mesh(obj_cfg, index: int, mesh):
+    """Vertices and faces of object `index`'s mesh: a given trimesh object or the config's file."""
+    import trimesh
+
+    if mesh is None:
+        path = obj_cfg.mesh_file
+        try:
+            mesh = trimesh.load(path, force="mesh")
+        except (OSError, ValueError) as e:
+            raise ValueError(f"objects[{index}].mesh_file={path!r} could not be read: {e}") from e
+    if not isinstance(mesh, trimesh.Trimesh):
+        raise ValueError(f"objects[{index}]: expected a trimesh.Trimesh mesh, got "
+                         f"{type(mesh).__name__}")
+    if len(mesh.faces) < 4:
+        raise ValueError(f"objects[{index}]: mesh has {len(mesh.faces)} faces, need >= 4")
+    if not mesh.is_convex:
+        raise ValueError(f"objects[{index}]: mesh is not convex (MJX collides a mesh as its convex "
+                         "hull); pass mesh.convex_hull instead")
+    return np.asarray(mesh.vertices, np.float64), np.asarray(mesh.faces, np.int64)
+
+
+def _object_geom_xml(i: int, o, size: float) -> tuple[str, float]:
+    """The geom element of object i at nominal size, and its resting height (body z)."""
+    rgba = _fmt(o.rgba)
+    ct, ca = _BITS["object"]
+    mu = 0.5 * (o.friction_range[0] + o.friction_range[1])
+    mass = 0.5 * (o.mass_range[0] + o.mass_range[1])
+    common = (f'name="obj{i}" contype="{ct}" conaffinity="{ca}" rgba="{rgba}" mass="{mass:.9g}" '
+              f'friction="{mu:.9g} 0.005 0.0001" condim="3"')
+    if o.kind == "box":
+        return f'<geom type="box" size="{size} {size} {size}" {common}/>', size
+    if o.kind == "sphere":
+        return f'<geom type="sphere" size="{size}" {common}/>', size
+    if o.kind == "capsule":
+        # lying on its side (long axis = body x) so it rests stably on the table
+        half = size * o.capsule_aspect
+        return (f'<geom type="capsule" size="{size} {half}" quat="0.70710678 0 0.70710678 0" '
+                f'{common}/>', size)
+    return f'<geom type="mesh" mesh="mesh{i}" {common}/>', 0.0  # height fixed after compiling
+
+
+def _scene_xml(config, mesh_data: dict) -> str:
+    c = config
+    cam = c.camera
+    kxy = c.actuator_force / XY_REACH
+    kz = c.actuator_force / Z_REACH
+    m_all = PUSHER_MASS + FINGER_MASS
+    # near-critical damping of the slide springs (zeta ~ 0.7): damped, not sluggish
+    cxy = 1.4 * np.sqrt(kxy * (m_all + SLIDE_ARMATURE))
+    cz = 1.4 * np.sqrt(kz * (m_all + SLIDE_ARMATURE))
+    assets = []
+    for i, (verts, faces) in mesh_data.items():
+        scale = c.objects[i].size_range[0]
+        assets.append(f'<mesh name="mesh{i}" vertex="{_fmt(verts)}" face="{_fmt(faces)}" '
+                      f'scale="{scale} {scale} {scale}"/>')
+    objects = []
+    for i, o in enumerate(c.objects):
+        size = 0.5 * (o.size_range[0] + o.size_range[1])
+        geom, z = _object_geom_xml(i, o, size)
+        objects.append(f'<body name="object{i}" pos="{REF_X} 0 {z + REF_DZ * i:.9g}">'
+                       f'<freejoint name="object{i}"/>{geom}</body>')
+    px, py, pz = PUSHER_HALF
+    t_ct, t_ca = _BITS["table"]
+    f_ct, f_ca = _BITS["finger"]
+    v_ct, v_ca = _BITS["visual"]
+    ft_z = -pz
+    return f"""<mujoco model="contactjax_pusher">
+  <compiler angle="radian" autolimits="true"/>
+  <option timestep="{c.timestep}" iterations="{c.solver_iterations}"
+          ls_iterations="{c.ls_iterations}" gravity="0 0 -9.81"/>
+  <visual><global offwidth="640" offheight="640"/></visual>
+  <asset>
+    {' '.join(assets)}
+  </asset>
+  <worldbody>
+    <light name="sun" pos="0.3 -0.4 1.5" dir="-0.2 0.25 -1" directional="true"/>
+    <camera name="main" pos="{_fmt(cam.pos)}" xyaxes="{_fmt(look_at_xyaxes(cam.pos, cam.target))}"
+            fovy="{cam.fovy_deg}"/>
+    <geom name="table" type="plane" size="{TABLE_HALF} {TABLE_HALF} 0.01" rgba="0.8 0.8 0.8 1"
+          contype="{t_ct}" conaffinity="{t_ca}" friction="0.5 0.005 0.0001"/>
+    <body name="pusher" pos="0 0 {PUSHER_HEIGHT}" gravcomp="1">
+      <joint name="x" type="slide" axis="1 0 0" stiffness="{kxy:.9g}" damping="{cxy:.9g}"
+             armature="{SLIDE_ARMATURE}"/>
+      <joint name="y" type="slide" axis="0 1 0" stiffness="{kxy:.9g}" damping="{cxy:.9g}"
+             armature="{SLIDE_ARMATURE}"/>
+      <joint name="z" type="slide" axis="0 0 1" stiffness="{kz:.9g}" damping="{cz:.9g}"
+             armature="{SLIDE_ARMATURE}"/>
+      <joint name="yaw" type="hinge" axis="0 0 1" damping="{YAW_DAMPING}"
+             armature="{YAW_ARMATURE}"/>
+      <geom name="pusher" type="box" size="{px} {py} {pz}" mass="{PUSHER_MASS}"
+            rgba="0.2 0.3 0.8 1" contype="{v_ct}" conaffinity="{v_ca}"/>
+      <body name="finger" pos="0 0 {ft_z}">
+        <joint name="finger" type="hinge" axis="0 1 0" damping="{c.finger_damping}"
+               armature="{FINGER_ARMATURE}" range="{-FINGER_RANGE} {FINGER_RANGE}"/>
+        <geom name="finger" type="capsule" fromto="0 0 0 0 0 {-FINGER_LENGTH}"
+              size="{FINGER_RADIUS}" mass="{FINGER_MASS}" rgba="0.15 0.7 0.3 1"
+              contype="{f_ct}" conaffinity="{f_ca}" friction="0.5 0.005 0.0001" condim="3"/>
+        <site name="ft" pos="0 0 0" size="0.005"/>
+        <site name="tip" pos="0 0 {-FINGER_LENGTH}" size="{TOUCH_RADIUS}" type="sphere"/>
+      </body>
+    </body>
+    {' '.join(objects)}
+  </worldbody>
+  <actuator>
+    <motor name="x" joint="x" gear="{c.actuator_force}" ctrlrange="-1 1"/>
+    <motor name="y" joint="y" gear="{c.actuator_force}" ctrlrange="-1 1"/>
+    <motor name="z" joint="z" gear="{c.actuator_force}" ctrlrange="-1 1"/>
+    <motor name="yaw" joint="yaw" gear="{c.yaw_torque}" ctrlrange="-1 1"/>
+    <motor name="finger" joint="finger" gear="{c.finger_torque}" ctrlrange="-1 1"/>
+  </actuator>
+  <sensor>
+    <force name="finger_force" site="ft"/>
+    <torque name="finger_torque" site="ft"/>
+    <touch name="finger_touch" site="tip"/>
+  </sensor>
+</mujoco>
+"""
+
+
+def build_scene(config, meshes: dict | None = None) -> Scene:
+    """Builds and compiles the 5-DoF pusher scene of the proposal (section IV-C).
+
+    A table plane; a gravity-compensated pusher with slide joints x, y, z (soft centring springs)
+    and a yaw hinge; a capsule finger on a horizontal hinge with its own motor and passive damping
+    (a pendulum when not driven); five motors with ctrlrange [-1, 1] and gear = the force/torque
+    scale of SimConfig; a force + torque sensor at the finger's attachment and a touch sensor
+    around the fingertip; free objects from `config.objects`, resting on the table at nominal
+    size; a fixed camera "main" from `config.camera`.
+
+    Args:
+      config: a SimConfig.
+      meshes: optional {object index: trimesh.Trimesh} for kind="mesh" objects, used instead of
+        reading `mesh_file` (the mesh is scaled by size_range[0]).
+
+    Returns:
+      The compiled Scene.
+
+    Raises:
+      ValueError: bad mesh (unreadable file, not convex), MuJoCo compile errors, or a model that
+        MJX cannot handle (mjx.put_model fails).
+      TypeError: if `config` is not a SimConfig.
+    """
+    from contactjax.config import SimConfig
+
+    if not isinstance(config, SimConfig):
+        raise TypeError(f"config: expected a SimConfig, got {type(config).__name__}")
+    meshes = dict(meshes or {})
+    for i in meshes:
+        if not (isinstance(i, int) and 0 <= i < len(config.objects)
+                and config.objects[i].kind == _MESH_KIND):
+            raise ValueError(f"meshes: key {i!r} is not the index of a kind='mesh' object")
+    mesh_data = {i: _load_mesh(o, i, meshes.get(i)) for i, o in enumerate(config.objects)
+                 if o.kind == _MESH_KIND}
+    xml = _scene_xml(config, mesh_data)
+    try:
+        model = mujoco.MjModel.from_xml_string(xml)
+    except ValueError as e:
+        raise ValueError(f"the pusher scene failed to compile in MuJoCo: {e}") from e
+
+    n_obj = len(config.objects)
+    bid = lambda n: mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, n)
+    gid = lambda n: mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, n)
+    jid = lambda n: mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, n)
+    sid = lambda n: mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SENSOR, n)
+    obj_bodies = np.array([bid(f"object{i}") for i in range(n_obj)], np.int32)
+    obj_geoms = np.array([gid(f"obj{i}") for i in range(n_obj)], np.int32)
+    obj_joints = [jid(f"object{i}") for i in range(n_obj)]
+
+    # mesh objects: rest the lowest vertex on the table; inertia per unit mass for randomization
+    mesh_inertia = np.zeros((n_obj, 3))
+    mesh_rbound = np.zeros(n_obj)
+    for i in mesh_data:
+        g = obj_geoms[i]
+        mid = model.geom_dataid[g]
+        va, vn = model.mesh_vertadr[mid], model.mesh_vertnum[mid]
+        v = model.mesh_vert[va:va + vn]
+        # vertices are in the geom frame, the geom frame sits at geom_pos/quat in the body frame
+        rot = np.zeros(9)
+        mujoco.mju_quat2Mat(rot, model.geom_quat[g])
+        vb = v @ rot.reshape(3, 3).T + model.geom_pos[g]
+        model.body_pos[obj_bodies[i], 2] = -vb[:, 2].min() + REF_DZ * i
+        mesh_inertia[i] = model.body_inertia[obj_bodies[i]] / model.body_mass[obj_bodies[i]]
+        mesh_rbound[i] = model.geom_rbound[g]
+    # stack objects above one another at qpos0 (a valid, non-overlapping reference pose);
+    # rollouts place them on the table
+    for i in range(n_obj):
+        model.qpos0[model.jnt_qposadr[obj_joints[i]]:model.jnt_qposadr[obj_joints[i]] + 3] = \
+            model.body_pos[obj_bodies[i]]
+    mujoco.mj_setConst(model, mujoco.MjData(model))
+
+    try:
+        from mujoco import mjx
+
+        mjx.put_model(model)
+    except (ValueError, NotImplementedError) as e:
+        raise ValueError(f"MJX cannot simulate this scene (mjx.put_model failed): {e}") from e
+
+    role = np.full(model.ngeom, Role.HIDDEN, np.int32)
+    object_index = np.full(model.ngeom, -1, np.int32)
+    role[gid("table")] = Role.TABLE
+    role[gid("pusher")] = Role.MANIPULATOR
+    role[gid("finger")] = Role.MANIPULATOR
+    for i, g in enumerate(obj_geoms):
+        role[g] = Role.OBJECT
+        object_index[g] = i
+    kxy = config.actuator_force / XY_REACH
+    kz = config.actuator_force / Z_REACH
+    return Scene(
+        model=model,
+        geoms=describe_geoms(model, role, object_index),
+        config=config,
+        camera_name="main",
+        xml=xml,
+        pusher_body=bid("pusher"),
+        finger_body=bid("finger"),
+        object_bodies=obj_bodies,
+        object_geoms=obj_geoms,
+        object_qpos_adr=np.array([model.jnt_qposadr[j] for j in obj_joints], np.int32),
+        object_dof_adr=np.array([model.jnt_dofadr[j] for j in obj_joints], np.int32),
+        pusher_qpos_adr=np.array([model.jnt_qposadr[jid(n)] for n in ("x", "y", "z", "yaw")],
+                                 np.int32),
+        finger_qpos_adr=int(model.jnt_qposadr[jid("finger")]),
+        force_adr=int(model.sensor_adr[sid("finger_force")]),
+        torque_adr=int(model.sensor_adr[sid("finger_torque")]),
+        touch_adr=int(model.sensor_adr[sid("finger_touch")]),
+        finger_site=mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SITE, "ft"),
+        finger_geom=gid("finger"),
+        slide_stiffness=(kxy, kxy, kz),
+        object_mesh_inertia=mesh_inertia,
+        object_mesh_rbound=mesh_rbound,
+    )
