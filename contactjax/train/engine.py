@@ -1,0 +1,500 @@
+"""The training engine: a pure train step, fused calls, and the host loop around them.
+
+The training program is a pure function of (state, hyper-parameters, data): step s draws its
+windows with the key `fold_in(state.key, s)`, so the result of a run does not depend on where it
+was interrupted and resumed (on CPU a killed-and-resumed run ends bitwise equal to an
+uninterrupted one; tests/train checks it). `steps_per_call` steps are fused into one jitted
+`lax.scan` whose input state is donated; the host sees one metrics record per call.
+
+Failure is data inside the program: a step whose loss, gradient norm or updated parameters are
+not finite is *skipped* (parameters and optimizer state kept, `skipped` and `streak` counted).
+The host stops the run when `streak` reaches `max_streak` consecutive skipped steps and never
+writes a checkpoint after that, so the last checkpoint on disk is the last good state.
+
+This module knows nothing about the model: a `Task` gives the parameter init, the unweighted loss
+terms, the batch sampler and the evaluation; the optimizer is `contactjax.nn.optim`'s.
+`contactjax.train.trainer` builds both for the real model.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import json
+import math
+import signal
+import threading
+import time
+from collections.abc import Callable, Iterator, Sequence
+from pathlib import Path
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from contactjax._types import Array, PRNGKey, PyTree
+
+# ---------------------------------------------------------------------------- pytrees
+
+
+class TrainState(NamedTuple):
+    """Everything a run needs to continue; a pytree (leading [R] axis in a sweep).
+
+    Fields:
+      params: the model parameters (nested dicts).
+      opt_state: the optimizer state (`contactjax.nn.optim.AdamState`; it holds the traced
+        optimizer hyper-parameters lr, weight_decay, clip_norm, ...).
+      weights: {term name: [] float32}, the traced loss weights of the total (equation 20).
+      step: [] int32, steps taken (skipped ones included).
+      key: [2] uint32, the run's data key; step s samples with fold_in(key, s).
+      skipped: [] int32, steps skipped so far (non-finite loss, gradient or update).
+      streak: [] int32, consecutive skipped steps up to now.
+    """
+
+    params: PyTree
+    opt_state: PyTree
+    weights: dict[str, Array]
+    step: Array
+    key: Array
+    skipped: Array
+    streak: Array
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class Task:
+    """What to train, as pure functions (compared by identity: one jitted program per Task).
+
+    Fields:
+      init_params: key -> params.
+      loss_terms: (params, batch) -> {name: [] float32}, the *unweighted* loss terms; the total
+        is sum(weights[name] * term) over `term_names`.
+      sample: (data, key) -> batch, pure, for on-device data; None when batches are streamed
+        from the host (then each call receives a stacked [steps_per_call, ...] batch pytree).
+      batch_size: windows per batch (for throughput).
+      term_names: the loss terms, in the order they are logged.
+      eval_terms: (params, eval_data) -> {name: [] float32}; default: mean of `loss_terms` over
+        the leading axis of eval_data (a stacked batch [E, ...]).
+    """
+
+    init_params: Callable[[PRNGKey], PyTree]
+    loss_terms: Callable[[PyTree, Any], dict[str, Array]]
+    sample: Callable[[Any, PRNGKey], Any] | None
+    batch_size: int
+    term_names: tuple[str, ...]
+    eval_terms: Callable[[PyTree, Any], dict[str, Array]] | None = None
+
+
+def init_state(task: Task, optimizer: Any, key: PRNGKey, weights: dict[str, float],
+               **opt_hparams: Any) -> TrainState:
+    """A fresh state: params from split(key)[0], data key split(key)[1].
+
+    Args:
+      task: the problem.
+      optimizer: a `contactjax.nn.optim.Optimizer` (init(params, **hparams), update).
+      key: the run's key.
+      weights: {term: weight} for every name of task.term_names.
+      **opt_hparams: optimizer hyper-parameter overrides (lr, weight_decay, clip_norm, ...);
+        may be traced (a sweep vmaps this function).
+    Raises:
+      ValueError: if `weights` does not name exactly task.term_names.
+    """
+    if set(weights) != set(task.term_names):
+        raise ValueError(f"weights: expected the terms {sorted(task.term_names)}, "
+                         f"got {sorted(weights)}")
+    k_init, k_data = jax.random.split(key)
+    params = task.init_params(k_init)
+    return TrainState(params=params, opt_state=optimizer.init(params, **opt_hparams),
+                      weights={k: jnp.asarray(weights[k], jnp.float32) for k in task.term_names},
+                      step=jnp.zeros((), jnp.int32), key=k_data,
+                      skipped=jnp.zeros((), jnp.int32), streak=jnp.zeros((), jnp.int32))
+
+
+def tree_all_finite(tree: PyTree) -> Array:
+    """[] bool: every element of every floating leaf is finite."""
+    leaves = [jnp.all(jnp.isfinite(x)) for x in jax.tree_util.tree_leaves(tree)
+              if jnp.issubdtype(jnp.asarray(x).dtype, jnp.inexact)]
+    return jnp.all(jnp.stack(leaves)) if leaves else jnp.asarray(True)
+
+
+# ---------------------------------------------------------------------------- the program
+
+
+def _weighted_total(terms: dict[str, Array], weights: dict[str, Array],
+                    names: Sequence[str]) -> Array:
+    return sum(weights[k] * terms[k] for k in names)
+
+
+def _train_step(task: Task, optimizer: Any, state: TrainState, data: Any, batch: Any,
+                total_steps: Array) -> tuple[TrainState, dict[str, Array]]:
+    """One optimisation step (or a no-op once state.step >= total_steps)."""
+    names = task.term_names
+
+    def do(state):
+        b = batch if task.sample is None else task.sample(
+            data, jax.random.fold_in(state.key, state.step))
+
+        def objective(params):
+            terms = task.loss_terms(params, b)
+            return _weighted_total(terms, state.weights, names), terms
+
+        (total, terms), grads = jax.value_and_grad(objective, has_aux=True)(state.params)
+        new_params, new_opt, info = optimizer.update(grads, state.opt_state, state.params)
+        # The optimizer skips non-finite gradients itself; this also catches a non-finite loss
+        # with finite gradients and a non-finite update, and keeps the counters in one place.
+        ok = (jnp.isfinite(total) & jnp.isfinite(info.grad_norm) & ~info.skipped
+              & tree_all_finite(new_params))
+        keep = lambda new, old: jax.tree_util.tree_map(
+            lambda a, b: jnp.where(ok, a, b), new, old)
+        new_state = state._replace(
+            params=keep(new_params, state.params), opt_state=keep(new_opt, state.opt_state),
+            step=state.step + 1, skipped=state.skipped + (~ok).astype(jnp.int32),
+            streak=jnp.where(ok, 0, state.streak + 1).astype(jnp.int32))
+        m = {k: terms[k].astype(jnp.float32) for k in names}
+        m.update(loss=total.astype(jnp.float32), grad_norm=info.grad_norm.astype(jnp.float32),
+                 lr=info.lr.astype(jnp.float32), ok=ok, active=jnp.asarray(True))
+        return new_state, m
+
+    def idle(state):
+        m = {k: jnp.zeros((), jnp.float32) for k in (*names, "loss", "grad_norm", "lr")}
+        m.update(ok=jnp.asarray(False), active=jnp.asarray(False))
+        return state, m
+
+    return jax.lax.cond(state.step < total_steps, do, idle, state)
+
+
+def _reduce_call(ms: dict[str, Array], names: Sequence[str]) -> dict[str, Array]:
+    """Per-call metrics from per-step ones [n]: means over good steps, counts, last lr."""
+    ok = ms["ok"].astype(jnp.float32)
+    n_ok = jnp.sum(ok)
+    out = {}
+    for k in (*names, "loss", "grad_norm"):
+        # Mean over the steps that were taken; NaN when every step of the call was skipped.
+        v = jnp.where(ms["ok"], ms[k], 0.0)
+        out[k] = jnp.where(n_ok > 0, jnp.sum(v) / jnp.maximum(n_ok, 1.0), jnp.nan)
+    active = ms["active"]
+    n_active = jnp.sum(active.astype(jnp.int32))
+    last = jnp.maximum(n_active - 1, 0)
+    out["lr"] = ms["lr"][last]
+    out["steps"] = n_active
+    out["skipped"] = jnp.sum((active & ~ms["ok"]).astype(jnp.int32))
+    return out
+
+
+def make_call(task: Task, optimizer: Any, n_steps: int) -> Callable:
+    """The un-jitted fused call (state, data, xs, total_steps) -> (state, metrics).
+
+    `xs` is None for on-device sampling, else a stacked batch [n_steps, ...]. Steps at or beyond
+    `total_steps` are no-ops, so one compiled program serves every call, the last one included.
+    """
+    def call(state, data, xs, total_steps):
+        def body(s, x):
+            return _train_step(task, optimizer, s, data, x, total_steps)
+
+        state, ms = jax.lax.scan(body, state, xs, length=n_steps)
+        return state, _reduce_call(ms, task.term_names)
+
+    return call
+
+
+def make_eval(task: Task) -> Callable:
+    """The un-jitted evaluation (params, eval_data) -> {term: [] float32, "loss" excluded}."""
+    if task.eval_terms is not None:
+        return task.eval_terms
+
+    def evaluate(params, eval_data):
+        terms = jax.lax.map(lambda b: task.loss_terms(params, b), eval_data)
+        return {k: jnp.mean(v) for k, v in terms.items()}
+
+    return evaluate
+
+
+# ---------------------------------------------------------------------------- host helpers
+
+
+class StopFlag:
+    """Set by SIGINT/SIGTERM (or by `request`): the loop finishes its call, checkpoints, stops."""
+
+    def __init__(self) -> None:
+        self.signum: int | None = None
+
+    def request(self, signum: int = signal.SIGTERM) -> None:
+        self.signum = signum
+
+    def __bool__(self) -> bool:
+        return self.signum is not None
+
+
+@contextlib.contextmanager
+def graceful_signals(flag: StopFlag) -> Iterator[StopFlag]:
+    """Routes SIGINT and SIGTERM to `flag` for the duration (main thread only).
+
+    A second SIGINT while a stop is pending raises KeyboardInterrupt (the user insists).
+    Previous handlers are restored on exit.
+    """
+    if threading.current_thread() is not threading.main_thread():
+        yield flag
+        return
+    sigs = (signal.SIGINT, signal.SIGTERM)
+    old = {s: signal.getsignal(s) for s in sigs}
+
+    def handler(signum, frame):
+        if flag and signum == signal.SIGINT:
+            raise KeyboardInterrupt
+        flag.request(signum)
+
+    for s in sigs:
+        signal.signal(s, handler)
+    try:
+        yield flag
+    finally:
+        for s, h in old.items():
+            signal.signal(s, h)
+
+
+def to_host(tree: PyTree) -> PyTree:
+    """A numpy copy of a pytree (blocks)."""
+    return jax.tree_util.tree_map(np.asarray, jax.device_get(tree))
+
+
+def index_run(tree: PyTree, i: int) -> PyTree:
+    """Run i of a stacked [R, ...] pytree."""
+    return jax.tree_util.tree_map(lambda x: x[i], tree)
+
+
+def stack_trees(trees: Sequence[PyTree]) -> PyTree:
+    """Stacks equal-structure pytrees on a new leading axis."""
+    return jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *trees)
+
+
+def _json_value(v: Any) -> Any:
+    v = np.asarray(v)
+    if v.dtype == bool:
+        return bool(v)
+    if np.issubdtype(v.dtype, np.integer):
+        return int(v)
+    f = float(v)
+    return f if math.isfinite(f) else str(f)  # JSON has no NaN/Inf: write "nan", "inf"
+
+
+class MetricsLog:
+    """metrics.jsonl: one JSON object per line; `truncate_after(step)` drops lines past a resume.
+
+    Lines: {"kind": "train" | "eval" | "event", "step": int, ...}.
+    """
+
+    def __init__(self, path: Path) -> None:
+        self.path = Path(path)
+
+    def truncate_after(self, step: int) -> None:
+        if not self.path.exists():
+            return
+        keep = [ln for ln in self.path.read_text().splitlines()
+                if ln.strip() and json.loads(ln).get("step", 0) <= step]
+        self.path.write_text("".join(ln + "\n" for ln in keep))
+
+    def write(self, record: dict[str, Any]) -> None:
+        rec = {k: (_json_value(v) if not isinstance(v, str) else v) for k, v in record.items()}
+        with self.path.open("a") as f:
+            f.write(json.dumps(rec) + "\n")
+            f.flush()
+
+    def read(self) -> list[dict[str, Any]]:
+        if not self.path.exists():
+            return []
+        return [json.loads(ln) for ln in self.path.read_text().splitlines() if ln.strip()]
+
+
+def read_metrics(path: str | Path, kind: str | None = "train") -> list[dict[str, Any]]:
+    """The records of a metrics.jsonl (of one kind, or all when kind is None)."""
+    recs = MetricsLog(Path(path)).read()
+    return recs if kind is None else [r for r in recs if r.get("kind") == kind]
+
+
+@dataclasses.dataclass
+class RunResult:
+    """How one run ended: status "finished" | "interrupted" | "diverged", at `step`."""
+
+    run_dir: Path
+    status: str
+    step: int
+    message: str = ""
+    checkpoint_step: int | None = None
+
+
+def _stack_xs(batches: list[Any], n: int) -> Any:
+    """Stacks host batches to [n, ...], padding with the last (steps past the end are no-ops)."""
+    batches = batches + [batches[-1]] * (n - len(batches))
+    return jax.tree_util.tree_map(lambda *xs: np.stack([np.asarray(x) for x in xs]), *batches)
+
+
+def fit(task: Task, optimizer: Any, state: TrainState, data: Any, *, run_dirs: Sequence[Path],
+        total_steps: int, steps_per_call: int, checkpoint_every: int, eval_every: int,
+        save_checkpoint: Callable[[Path, TrainState], None], eval_data: Any = None,
+        stream: Callable[[int], Iterator[Any]] | None = None, sweep: bool = False,
+        max_streak: int = 20, progress: bool = True,
+        callback: Callable[[dict[str, Any]], None] | None = None,
+        stop: StopFlag | None = None) -> tuple[TrainState, list[RunResult]]:
+    """Trains `state` to `total_steps` in fused calls; logs, evaluates, checkpoints.
+
+    Args:
+      task, optimizer: the problem and the nn.optim optimizer.
+      state: the start state (fresh or resumed); with `sweep`, every leaf has a leading [R] axis
+        and all runs are at the same step. Its buffers are donated (do not reuse them).
+      data: the on-device data pytree passed to task.sample (None when streaming).
+      run_dirs: one directory per run (R of them with `sweep`, else 1): metrics.jsonl is
+        appended there and `save_checkpoint(run_dir, host_state)` is called with that run's
+        state (numpy) every `checkpoint_every` steps, at the end and on a stop signal.
+      total_steps, steps_per_call, checkpoint_every, eval_every: the cadence (steps).
+      save_checkpoint: writes one run's state (the caller owns the file format).
+      eval_data: held-out data for `make_eval(task)`, evaluated every `eval_every` steps and at
+        the end; None: no evaluation.
+      stream: for host-streamed data, `stream(step)` yields batches from that step on
+        (deterministic in `step`, so resume is exact); None: on-device sampling from `data`.
+      sweep: vmap over the runs' leading axis.
+      max_streak: a run with this many consecutive skipped (non-finite) steps is diverged: it is
+        stopped and never checkpointed again (its last checkpoint is the last good state).
+        No checkpoint is written while a run is inside a streak of skipped steps.
+      progress: show a tqdm bar.
+      callback: called with each train record (the first run's) after its call; it may raise to
+        abort (the tests use it to simulate a crash).
+      stop: a StopFlag to watch (SIGINT/SIGTERM are routed to it while fitting).
+
+    Returns:
+      (final state, one RunResult per run).
+    """
+    from tqdm.auto import tqdm
+
+    run_dirs = [Path(d) for d in run_dirs]
+    n_runs = len(run_dirs)
+    if (n_runs > 1) != sweep and not (sweep and n_runs >= 1):
+        raise ValueError(f"run_dirs: {n_runs} directories given but sweep={sweep}")
+    if task.sample is None and stream is None:
+        raise ValueError("stream: task.sample is None, so batches must be streamed")
+    call = make_call(task, optimizer, steps_per_call)
+    evaluate = make_eval(task)
+    if sweep:
+        call = jax.vmap(call, in_axes=(0, None, None, None))
+        evaluate = jax.vmap(evaluate, in_axes=(0, None))
+    call_jit = jax.jit(call, donate_argnums=(0,))
+    eval_jit = jax.jit(evaluate)
+    logs = [MetricsLog(d / "metrics.jsonl") for d in run_dirs]
+    stop = stop if stop is not None else StopFlag()
+    total_arr = jnp.asarray(total_steps, jnp.int32)
+    per_run = lambda tree, i: index_run(tree, i) if sweep else tree
+
+    step = int(np.asarray(state.step).reshape(-1)[0])
+    results = [RunResult(d, "running", step) for d in run_dirs]
+    alive = [True] * n_runs
+    it = stream(step) if stream is not None else None
+
+    def next_xs():
+        if it is None:
+            return None
+        batches = []
+        for _ in range(min(steps_per_call, total_steps - step)):
+            batches.append(next(it))
+        return jax.device_put(_stack_xs(batches, steps_per_call))
+
+    def checkpoint(host_state, at_step):
+        streaks = np.asarray(host_state.streak).reshape(-1)
+        for i, d in enumerate(run_dirs):
+            # A run in a streak of skipped steps is suspect: keep its previous checkpoint.
+            if alive[i] and streaks[i] == 0:
+                save_checkpoint(d, per_run(host_state, i))
+                results[i].checkpoint_step = at_step
+                logs[i].write({"kind": "event", "step": at_step, "event": "checkpoint"})
+
+    def run_eval(at_step):
+        terms = to_host(eval_jit(state.params, eval_data))
+        weights = to_host(state.weights)
+        for i in range(n_runs):
+            rec = {"kind": "eval", "step": at_step}
+            rec.update({k: per_run(v, i) for k, v in terms.items()})
+            rec["loss"] = sum(float(per_run(weights[k], i)) * float(per_run(terms[k], i))
+                              for k in task.term_names if k in terms)
+            logs[i].write(rec)
+        return terms
+
+    if step >= total_steps:
+        for r in results:
+            r.status, r.message = "finished", f"already at step {step} >= steps={total_steps}"
+        return state, results
+
+    xs = next_xs()
+    t0 = time.perf_counter()
+    compiled = call_jit.lower(state, data, xs, total_arr).compile()
+    compile_s = time.perf_counter() - t0
+    for lg in logs:
+        lg.write({"kind": "event", "step": step, "event": "compiled", "compile_s": compile_s})
+    bar = tqdm(total=total_steps, initial=step, unit="step", disable=not progress,
+               dynamic_ncols=True, leave=True)
+    last_ckpt = step
+    start_wall = time.perf_counter()
+    try:
+        with graceful_signals(stop):
+            while step < total_steps and not stop and any(alive):
+                t_call = time.perf_counter()
+                state, m = compiled(state, data, xs, total_arr)
+                m = to_host(m)
+                dt = time.perf_counter() - t_call
+                n_done = int(np.asarray(m["steps"]).reshape(-1)[0])
+                step += n_done
+                wps = n_runs * task.batch_size * n_done / max(dt, 1e-9)
+                streak = np.asarray(to_host(state.streak)).reshape(-1)
+                for i in range(n_runs):
+                    rec = {"kind": "train", "step": step}
+                    rec.update({k: per_run(v, i) for k, v in m.items() if k != "steps"})
+                    rec.update(skipped_total=per_run(to_host(state.skipped), i),
+                               windows_per_s=wps, call_s=dt,
+                               wall_s=time.perf_counter() - start_wall)
+                    logs[i].write(rec)
+                    if alive[i] and streak[i] >= max_streak:
+                        alive[i] = False
+                        msg = (f"diverged at step {step}: {int(streak[i])} consecutive steps had "
+                               f"a non-finite loss, gradient or update; the last good "
+                               f"checkpoint (step {results[i].checkpoint_step}) is kept")
+                        results[i].status, results[i].step, results[i].message = (
+                            "diverged", step, msg)
+                        logs[i].write({"kind": "event", "step": step, "event": "diverged",
+                                       "message": msg})
+                first = {k: float(np.asarray(per_run(m[k], 0))) for k in (*task.term_names,
+                                                                        "loss")}
+                bar.update(n_done)
+                bar.set_postfix({**{k: _fmt(v) for k, v in first.items()},
+                                 "win/s": f"{wps:.0f}"}, refresh=False)
+                if callback is not None:
+                    callback({"step": step, **first, "windows_per_s": wps})
+                if step >= total_steps or step // checkpoint_every > last_ckpt // checkpoint_every:
+                    checkpoint(to_host(state), step)
+                    last_ckpt = step
+                crossed_eval = step // eval_every > (step - n_done) // eval_every
+                if eval_data is not None and (step >= total_steps or crossed_eval):
+                    run_eval(step)
+                if step < total_steps and not stop and any(alive):
+                    xs = next_xs()
+            if stop and last_ckpt != step:
+                checkpoint(to_host(state), step)
+                last_ckpt = step
+    finally:
+        bar.close()
+    for r in results:
+        if r.status == "running":
+            r.step = step
+            if step >= total_steps:
+                r.status, r.message = "finished", f"finished {step} steps"
+            else:
+                name = signal.Signals(stop.signum).name if stop else "stop"
+                r.status = "interrupted"
+                r.message = (f"interrupted by {name} at step {step}; checkpoint written, "
+                             f"run the same command again to resume")
+    return state, results
+
+
+def _fmt(v: float) -> str:
+    return f"{v:.3g}" if math.isfinite(v) else str(v)
+
+
+__all__ = ["MetricsLog", "RunResult", "StopFlag", "Task", "TrainState", "fit",
+           "graceful_signals", "index_run", "init_state", "make_call", "make_eval",
+           "read_metrics", "stack_trees", "to_host", "tree_all_finite"]

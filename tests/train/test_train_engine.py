@@ -1,0 +1,172 @@
+"""The training machinery on a small regression problem: resume, signals, NaN stop, metrics."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+from pathlib import Path
+
+import jax
+import numpy as np
+import pytest
+from _train_helpers import config, eval_data, make_data, make_task
+
+from contactjax.nn import serialize
+from contactjax.train import checkpoint as ckpt
+from contactjax.train.engine import StopFlag, read_metrics
+from contactjax.train.trainer import MAX_STREAK, TrainingDiverged, raise_if_diverged, train_task
+
+HERE = Path(__file__).parent
+
+
+@pytest.fixture(scope="module")
+def data():
+    return make_data(jax.random.PRNGKey(1))
+
+
+@pytest.fixture(scope="module")
+def task():
+    return make_task()
+
+
+@pytest.fixture(scope="module")
+def uninterrupted(tmp_path_factory, task, data):
+    d = tmp_path_factory.mktemp("full")
+    state, res = train_task(task, [config()], [d], data=data, eval_data=eval_data(),
+                            progress=False)
+    return d, jax.device_get(state), res
+
+
+def _leaves(tree):
+    return [np.asarray(x) for x in jax.tree_util.tree_leaves(tree)]
+
+
+def test_training_lowers_both_terms_and_logs_every_call(uninterrupted):
+    d, state, res = uninterrupted
+    assert res[0].status == "finished" and res[0].step == 60
+    train = read_metrics(d / "metrics.jsonl")
+    assert [r["step"] for r in train] == list(range(10, 70, 10))
+    for k in ("mask_m", "dynamics", "loss", "lr", "grad_norm", "skipped", "windows_per_s"):
+        assert all(k in r for r in train), k
+    for term in ("mask_m", "dynamics"):
+        assert train[-1][term] < 0.2 * train[0][term], term
+    evals = read_metrics(d / "metrics.jsonl", "eval")
+    assert [r["step"] for r in evals] == [30, 60]
+    assert evals[-1]["mask_m"] < evals[0]["mask_m"]
+    # The logged total is the weighted sum of the logged terms (weights are all 1).
+    assert train[-1]["loss"] == pytest.approx(train[-1]["mask_m"] + train[-1]["dynamics"],
+                                              rel=1e-5)
+    # lr follows warm-up then cosine decay: peaks near the start, ends near zero.
+    lrs = [r["lr"] for r in train]
+    assert lrs[0] == pytest.approx(0.1 * (0.5 * (1 + np.cos(np.pi * 4 / 55))), rel=1e-4)
+    assert lrs[-1] < 3e-3
+
+
+def test_checkpoint_holds_the_final_state_and_config(uninterrupted, task):
+    d, state, _ = uninterrupted
+    tree, meta = ckpt.load_checkpoint(d)
+    assert meta["step"] == 60 and meta["status"] == "finished"
+    assert ckpt.read_config(d) == config()
+    for a, b in zip(_leaves(tree["params"]), _leaves(state.params), strict=True):
+        np.testing.assert_array_equal(a, b)
+
+
+class _Crash(Exception):
+    pass
+
+
+def test_resume_after_a_crash_is_bitwise_equal(tmp_path, task, data, uninterrupted):
+    _, full_state, _ = uninterrupted
+    calls = []
+
+    def crash_after_three(rec):
+        calls.append(rec["step"])
+        if len(calls) == 3:
+            raise _Crash  # dies at step 30, after the step-20 checkpoint, before step 30's
+
+    with pytest.raises(_Crash):
+        train_task(task, [config()], [tmp_path], data=data, eval_data=eval_data(),
+                   progress=False, callback=crash_after_three)
+    assert serialize.load_metadata(ckpt.checkpoint_path(tmp_path))["step"] == 20
+    state, res = train_task(task, [config()], [tmp_path], data=data, eval_data=eval_data(),
+                            progress=False)
+    assert res[0].status == "finished"
+    for a, b in zip(_leaves(jax.device_get(state)), _leaves(full_state), strict=True):
+        np.testing.assert_array_equal(a, b)
+    # metrics.jsonl reads as one run: the lines past the checkpoint were dropped on resume.
+    assert [r["step"] for r in read_metrics(tmp_path / "metrics.jsonl")] == list(range(10, 70, 10))
+
+
+def test_stop_flag_checkpoints_and_resume_matches(tmp_path, task, data, uninterrupted):
+    _, full_state, _ = uninterrupted
+    stop = StopFlag()
+
+    def stop_at_40(rec):
+        if rec["step"] == 40:
+            stop.request(signal.SIGTERM)  # what the SIGTERM handler does
+
+    _, res = train_task(task, [config(checkpoint_every=1000)], [tmp_path], data=data,
+                        progress=False, callback=stop_at_40, stop=stop)
+    assert res[0].status == "interrupted" and "SIGTERM" in res[0].message
+    assert serialize.load_metadata(ckpt.checkpoint_path(tmp_path))["step"] == 40
+    state, res = train_task(task, [config(checkpoint_every=1000)], [tmp_path], data=data,
+                            progress=False)
+    for a, b in zip(_leaves(jax.device_get(state).params), _leaves(full_state.params),
+                    strict=True):
+        np.testing.assert_array_equal(a, b)
+
+
+def test_sigterm_to_a_training_process_checkpoints_and_exits_cleanly(tmp_path):
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(HERE), str(HERE.parents[1])]))
+    proc = subprocess.Popen([sys.executable, str(HERE / "_sigterm_child.py"), str(tmp_path)],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+    line = proc.stdout.readline()  # the child prints READY after its first call
+    assert line.strip() == "READY", line + proc.stderr.read()
+    proc.send_signal(signal.SIGTERM)
+    out, err = proc.communicate(timeout=120)
+    assert proc.returncode == 0, err
+    result = json.loads(out.strip().splitlines()[-1])
+    assert result["status"] == "interrupted"
+    meta = serialize.load_metadata(ckpt.checkpoint_path(tmp_path))
+    last = read_metrics(tmp_path / "metrics.jsonl")[-1]
+    assert meta["step"] == last["step"] == result["step"] < 10**6
+
+
+def test_nan_stops_and_keeps_the_last_good_checkpoint(tmp_path, data):
+    task = make_task(nan_above=0.5)
+    with pytest.raises(TrainingDiverged, match="diverged at step .* non-finite"):
+        _, res = train_task(task, [config(steps=200, steps_per_call=5, checkpoint_every=5)],
+                            [tmp_path], data=data, progress=False)
+        raise_if_diverged(res)
+    train = read_metrics(tmp_path / "metrics.jsonl")
+    first_bad = next(r for r in train if r["skipped"] > 0)
+    assert train[-1]["step"] < 200  # stopped early
+    assert train[-1]["skipped_total"] >= MAX_STREAK
+    tree, meta = ckpt.load_checkpoint(tmp_path)
+    # The kept checkpoint is the last one before the first skipped step, and it is finite.
+    assert meta["step"] == (first_bad["step"] - 5)
+    assert all(np.all(np.isfinite(x)) for x in _leaves(tree))
+    assert float(np.sum(tree["params"]["b"])) < 0.5
+    events = read_metrics(tmp_path / "metrics.jsonl", "event")
+    assert events[-1]["event"] == "diverged"
+
+
+def test_refuses_to_write_a_non_finite_checkpoint(tmp_path, uninterrupted):
+    _, state, _ = uninterrupted
+    bad = state._replace(params=jax.tree_util.tree_map(lambda x: x * np.nan, state.params))
+    with pytest.raises(ValueError, match="refusing to write a non-finite state"):
+        ckpt.save_checkpoint(tmp_path, bad, config())
+    assert not ckpt.checkpoint_path(tmp_path).exists()
+
+
+def test_resume_with_another_configuration_is_refused(uninterrupted, task, data):
+    d, _, _ = uninterrupted
+    cfg = config()
+    other = cfg.replace(model=cfg.model.__class__(latent_dim=3))
+    with pytest.raises(ValueError, match="different configuration .*model"):
+        train_task(task, [other], [d], data=data, progress=False)
+    with pytest.raises(ValueError, match="already holds a checkpoint"):
+        train_task(task, [cfg], [d], data=data, progress=False, resume=False)
