@@ -401,9 +401,13 @@ class TrainConfig:
     checkpoint_every: int = 500
     seed: int = 0
     loss_weights: LossWeights = LossWeights()
+    eval_batches: int = 4  # held-out batches (of batch_size windows) per evaluation
+    nan_patience: int = 20  # consecutive skipped (non-finite) steps before a run is diverged
 
     def __post_init__(self):
         o = "TrainConfig"
+        _check_int(o, "eval_batches", self.eval_batches, 1, 1 << 20)
+        _check_int(o, "nan_patience", self.nan_patience, 1, 1 << 30)
         _check_int(o, "steps", self.steps, 1, 1 << 30)
         _check_range(o, "lr", self.lr, 0.0, 10.0, lo_open=True)
         _check_int(o, "warmup_steps", self.warmup_steps, 0, 1 << 30)
