@@ -45,6 +45,7 @@ import jax.numpy as jnp
 
 from contactjax._types import Array, PRNGKey, PyTree
 from contactjax.config import ModelConfig
+from contactjax.nn import layers as nnl
 
 # ------------------------------------------------------------------------------- MLP helpers
 
@@ -55,30 +56,23 @@ def mlp_param_count(n_in: int, width: int, depth: int, n_out: int) -> int:
     return sum(a * b + b for a, b in zip(sizes[:-1], sizes[1:], strict=True))
 
 
+def _mlp(width: int, depth: int, n_out: int) -> nnl.Layer:
+    return nnl.MLP(n_out, width, depth, activation="tanh", w_init=nnl.lecun_normal)
+
+
 def init_mlp(key: PRNGKey, n_in: int, width: int, depth: int, n_out: int,
              out_scale: float = 1.0) -> PyTree:
-    """MLP params {"layers": [{"w": [n_in, n_out], "b": [n_out]}, ...]}, LeCun-normal weights.
-
-    LeCun et al. 1998 ("Efficient BackProp") variance 1/fan_in, zero biases; the last layer's
-    weights are multiplied by `out_scale`.
-    """
-    sizes = [n_in] + [width] * depth + [n_out]
-    keys = jax.random.split(key, len(sizes) - 1)
-    layers = []
-    for i, (k, a, b) in enumerate(zip(keys, sizes[:-1], sizes[1:], strict=True)):
-        w = jax.random.normal(k, (a, b), jnp.float32) / math.sqrt(a)
-        if i == len(sizes) - 2:
-            w = w * out_scale
-        layers.append({"w": w, "b": jnp.zeros((b,), jnp.float32)})
-    return {"layers": layers}
+    """Params of a tanh `nn.layers.MLP` (LeCun-normal weights, LeCun et al. 1998; zero biases):
+    {"dense0": {"w", "b"}, "tanh0": {}, ..., "out": {"w", "b"}}; the output layer's weights are
+    multiplied by `out_scale`."""
+    _, params = _mlp(width, depth, n_out).init(key, (-1, n_in))
+    params["out"] = {**params["out"], "w": params["out"]["w"] * out_scale}
+    return params
 
 
-def apply_mlp(params: PyTree, x: Array) -> Array:
-    """tanh MLP on the last axis of x: [..., n_in] -> [..., n_out] (linear output)."""
-    layers = params["layers"]
-    for layer in layers[:-1]:
-        x = jnp.tanh(x @ layer["w"] + layer["b"])
-    return x @ layers[-1]["w"] + layers[-1]["b"]
+def apply_mlp(params: PyTree, x: Array, width: int, depth: int, n_out: int) -> Array:
+    """The tanh MLP on the last axis of x: [..., n_in] -> [..., n_out] (linear output)."""
+    return _mlp(width, depth, n_out).apply(params, x)
 
 
 # ------------------------------------------------------------------------------- sizes
@@ -168,7 +162,7 @@ def contact_logits(params: PyTree, cfg: ModelConfig, x: Array) -> Array:
     Returns:
       [...] float logits; ĉ = sigmoid(logits).
     """
-    return apply_mlp(params["classifier"], x)[..., 0]
+    return apply_mlp(params["classifier"], x, cfg.classifier_width, cfg.mlp_depth, 1)[..., 0]
 
 
 def vector_field(params: PyTree, cfg: ModelConfig, x: Array, u: Array,
@@ -189,8 +183,10 @@ def vector_field(params: PyTree, cfg: ModelConfig, x: Array, u: Array,
     lead = jnp.broadcast_shapes(x.shape[:-1], u.shape[:-1])
     x = jnp.broadcast_to(x, lead + x.shape[-1:])
     u = jnp.broadcast_to(u, lead + u.shape[-1:]).astype(x.dtype)
+    w, L = cfg.mlp_width, cfg.mlp_depth
     if cfg.kind == "blackbox":
-        return apply_mlp(params["f"], jnp.concatenate([x, u], axis=-1))
+        return apply_mlp(params["f"], jnp.concatenate([x, u], axis=-1), blackbox_width(cfg), L,
+                         2 * d)
     hard = cfg.hard_gate if hard_gate is None else hard_gate
     x_m, x_e = x[..., :d], x[..., d:]
     logit = contact_logits(params, cfg, x)[..., None]
@@ -201,9 +197,9 @@ def vector_field(params: PyTree, cfg: ModelConfig, x: Array, u: Array,
         if cfg.gate_grad == "stop":
             c = jax.lax.stop_gradient(c)
     xu = jnp.concatenate([x, u], axis=-1)
-    dx_m = apply_mlp(params["f_m"], jnp.concatenate([x_m, u], axis=-1)) + c * apply_mlp(
-        params["r_m"], xu)
-    dx_e = apply_mlp(params["f_e"], x_e) + c * apply_mlp(params["r_e"], xu)
+    dx_m = (apply_mlp(params["f_m"], jnp.concatenate([x_m, u], axis=-1), w, L, d)
+            + c * apply_mlp(params["r_m"], xu, w, L, d))
+    dx_e = apply_mlp(params["f_e"], x_e, w, L, d) + c * apply_mlp(params["r_e"], xu, w, L, d)
     return jnp.concatenate([dx_m, dx_e], axis=-1)
 
 

@@ -17,10 +17,11 @@ CFG = ModelConfig(latent_dim=4, enc_channels=(4, 8), dec_channels=(8, 4), mlp_wi
 
 def _np_mlp(p, x):
     """Independent float64 numpy tanh MLP."""
-    layers = p["layers"]
-    for layer in layers[:-1]:
-        x = np.tanh(x @ np.asarray(layer["w"], np.float64) + np.asarray(layer["b"], np.float64))
-    return x @ np.asarray(layers[-1]["w"], np.float64) + np.asarray(layers[-1]["b"], np.float64)
+    hidden = sorted((k for k in p if k.startswith("dense")), key=lambda k: int(k[5:]))
+    for k in hidden + ["out"]:
+        y = x @ np.asarray(p[k]["w"], np.float64) + np.asarray(p[k]["b"], np.float64)
+        x = y if k == "out" else np.tanh(y)
+    return x
 
 
 def _n_leaves(tree):
@@ -38,7 +39,7 @@ def setup():
 
 def _with_gate_bias(params, bias):
     p = jax.tree_util.tree_map(lambda a: a, params)
-    p["classifier"]["layers"][-1]["b"] = jnp.full((1,), bias)
+    p["classifier"]["out"]["b"] = jnp.full((1,), bias)
     return p
 
 
@@ -139,5 +140,5 @@ def test_gate_grad_stop_blocks_classifier_gradient(setup):
     norm = lambda t: sum(float(jnp.sum(a * a)) for a in jax.tree_util.tree_leaves(t))
     assert norm(g_full["classifier"]) > 1e-8
     assert norm(g_stop["classifier"]) == 0.0
-    np.testing.assert_allclose(g_stop["r_m"]["layers"][0]["w"], g_full["r_m"]["layers"][0]["w"],
+    np.testing.assert_allclose(g_stop["r_m"]["dense0"]["w"], g_full["r_m"]["dense0"]["w"],
                                rtol=1e-5, atol=1e-7)
