@@ -1,0 +1,495 @@
+"""The evaluation report: aggregation over seeds, targets, a markdown table, plots, videos, JSON.
+
+Input is a list of per-run results (`RunResult` dicts, written by `contactjax.eval.evaluate`):
+
+    {"run": str, "kind": "residual" | "blackbox", "seed": int,
+     "horizons_s": [H+1] seconds of simulated time after t_0,
+     "splits": {split: {variant: {"per_horizon": {metric: [H+1] floats},
+                                  "scalars": {metric: float}}}}}
+
+`variant` names a model evaluated in a run: the learned model itself ("residual", "blackbox"),
+its hard-gated rollout ("residual (hard gate)"), or a classical baseline fitted in that run's
+latent space ("DMDc @ residual", ...). Each (split, variant, metric, horizon) is aggregated over
+the runs (seeds) that have it: the mean and Student's t 95 % interval (`stats.t_interval`);
+with one seed the interval is undefined and the report says so.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from contactjax.eval.stats import t_interval
+
+SPLIT_TITLES = {"in_distribution": "In distribution (held-out trajectories, training ranges)",
+                "ood": "Out of distribution (objects and frictions outside the training ranges)"}
+
+# metric key -> (label, unit, lower_is_better)
+METRICS: dict[str, tuple[str, str, bool]] = {
+    "latent_err": ("latent rollout error, squared distance (eq. 19)", "latent units^2", True),
+    "latent_err_rel": ("latent rollout error / latent variance", "", True),
+    "mask_ce_m": ("manipulator mask cross-entropy", "nats/px", True),
+    "mask_ce_e": ("object mask cross-entropy", "nats/px", True),
+    "iou_m": ("manipulator mask IoU", "", False),
+    "iou_e": ("object mask IoU", "", False),
+    "flow_mse_m": ("manipulator masked flow MSE", "px^2", True),
+    "flow_mse_e": ("object masked flow MSE", "px^2", True),
+    "epe_m": ("manipulator flow end-point error", "px", True),
+    "epe_e": ("object flow end-point error", "px", True),
+    "contact_acc": ("contact accuracy (rolled-out latents)", "", False),
+    "contact_precision": ("contact precision (rolled-out latents)", "", False),
+    "contact_recall": ("contact recall (rolled-out latents)", "", False),
+    "contact_f1": ("contact F1 (rolled-out latents)", "", False),
+    "object_pos_cm": ("probe: object position error", "cm", True),
+    "object_yaw_deg": ("probe: object yaw error", "deg", True),
+    "pusher_pos_cm": ("probe: pusher position error", "cm", True),
+    "pusher_yaw_deg": ("probe: pusher yaw error", "deg", True),
+    "finger_deg": ("probe: finger angle error", "deg", True),
+}
+TABLE_METRICS = ("latent_err", "latent_err_rel", "iou_m", "iou_e", "mask_ce_e", "epe_m", "epe_e",
+                 "flow_mse_e", "contact_f1", "object_pos_cm", "object_yaw_deg", "pusher_pos_cm")
+PLOT_METRICS = ("latent_err_rel", "latent_err", "iou_e", "iou_m", "epe_e", "epe_m",
+                "contact_f1", "object_pos_cm", "object_yaw_deg", "pusher_pos_cm")
+SCALAR_LABELS = {
+    "contact_f1_encoded": "contact F1 on encoded latents (all window times)",
+    "contact_acc_encoded": "contact accuracy on encoded latents",
+    "contact_precision_encoded": "contact precision on encoded latents",
+    "contact_recall_encoded": "contact recall on encoded latents",
+    "contact_rate": "fraction of window times in contact (ground truth)",
+    "diverged_fraction": "fraction of rollouts that became non-finite",
+    "object_pos_cm_encoded": "probe object position error on encoded latents (cm)",
+    "object_yaw_deg_encoded": "probe object yaw error on encoded latents (deg)",
+    "pusher_pos_cm_encoded": "probe pusher position error on encoded latents (cm)",
+    "latent_scale": "latent variance (mean squared distance from the mean)",
+    "n_windows": "evaluated windows",
+}
+
+
+# ---------------------------------------------------------------------------- aggregation
+
+
+def _interval_dict(values: Sequence[float]) -> dict[str, float | int]:
+    ci = t_interval(values)
+    return {"mean": ci.mean, "lo": ci.lo, "hi": ci.hi, "n": ci.n,
+            "values": [float(v) for v in values]}
+
+
+def _check_runs(runs: Sequence[Mapping[str, Any]]) -> list[float]:
+    if not runs:
+        raise ValueError("runs: expected at least one evaluated run, got none")
+    for r in runs:
+        for key in ("run", "kind", "horizons_s", "splits"):
+            if key not in r:
+                raise ValueError(f"runs: run {r.get('run', '?')!r} has no {key!r} field")
+    h0 = [float(t) for t in runs[0]["horizons_s"]]
+    for r in runs[1:]:
+        h = [float(t) for t in r["horizons_s"]]
+        if len(h) != len(h0) or not np.allclose(h, h0):
+            raise ValueError(f"runs: run {r['run']!r} was evaluated at other horizons "
+                             f"({len(h)} times up to {h[-1]:.3g} s) than {runs[0]['run']!r} "
+                             f"({len(h0)} times up to {h0[-1]:.3g} s); evaluate all runs alike")
+    return h0
+
+
+def aggregate(runs: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
+    """Mean and 95 % t interval over runs of every (split, variant, metric[, horizon]).
+
+    Args:
+      runs: per-run results (module docstring).
+
+    Returns:
+      {"horizons_s": [H+1], "splits": {split: {variant: {"n_seeds": int, "runs": [names],
+       "per_horizon": {metric: {"mean": [H+1], "lo": [H+1], "hi": [H+1], "n": int}},
+       "scalars": {metric: {"mean", "lo", "hi", "n", "values"}}}}}}.
+      Intervals are NaN with one seed.
+
+    Raises:
+      ValueError: with no runs, a run missing a field, or runs at different horizons.
+    """
+    horizons = _check_runs(runs)
+    out: dict[str, Any] = {"horizons_s": horizons, "splits": {}}
+    splits: list[str] = []
+    for r in runs:
+        splits += [s for s in r["splits"] if s not in splits]
+    for split in splits:
+        variants: list[str] = []
+        for r in runs:
+            variants += [v for v in r["splits"].get(split, {}) if v not in variants]
+        agg_split: dict[str, Any] = {}
+        for var in variants:
+            recs = [(r["run"], r["splits"][split][var]) for r in runs
+                    if var in r["splits"].get(split, {})]
+            names = [n for n, _ in recs]
+            ph: dict[str, Any] = {}
+            metrics = []
+            for _, rec in recs:
+                metrics += [m for m in rec.get("per_horizon", {}) if m not in metrics]
+            for m in metrics:
+                rows = [np.asarray(rec["per_horizon"][m], np.float64) for _, rec in recs
+                        if m in rec.get("per_horizon", {})]
+                cols = np.stack(rows)  # [n_seeds, H+1]
+                cis = [t_interval(cols[:, i]) for i in range(cols.shape[1])]
+                ph[m] = {"mean": [c.mean for c in cis], "lo": [c.lo for c in cis],
+                         "hi": [c.hi for c in cis], "n": int(cols.shape[0])}
+            sc: dict[str, Any] = {}
+            skeys = []
+            for _, rec in recs:
+                skeys += [k for k in rec.get("scalars", {}) if k not in skeys]
+            for k in skeys:
+                vals = [float(rec["scalars"][k]) for _, rec in recs if k in rec.get("scalars", {})]
+                sc[k] = _interval_dict(vals)
+            agg_split[var] = {"n_seeds": len(recs), "runs": names, "per_horizon": ph,
+                              "scalars": sc}
+        out["splits"][split] = agg_split
+    return out
+
+
+def horizon_index(horizons_s: Sequence[float], t: float) -> int:
+    """Index of the evaluated horizon closest to t seconds."""
+    h = np.asarray(horizons_s, np.float64)
+    return int(np.argmin(np.abs(h - t)))
+
+
+# ---------------------------------------------------------------------------- targets
+
+
+def _fmt(v: float, digits: int = 3) -> str:
+    if v is None or (isinstance(v, float) and math.isnan(v)):
+        return "n/a"
+    if isinstance(v, float) and math.isinf(v):
+        return "inf" if v > 0 else "-inf"
+    a = abs(v)
+    if a != 0 and (a >= 1e4 or a < 1e-3):
+        return f"{v:.{digits - 1}e}"
+    return f"{v:.{digits}g}"
+
+
+def _cell(mean: float, lo: float, hi: float) -> str:
+    if math.isnan(lo):
+        return _fmt(mean)
+    return f"{_fmt(mean)} [{_fmt(lo)}, {_fmt(hi)}]"
+
+
+def check_targets(agg: Mapping[str, Any], *, split: str = "in_distribution",
+                  model: str = "residual", baseline: str = "blackbox",
+                  t_mask_s: float = 1.0, t_probe_s: float = 1.0) -> list[dict[str, Any]]:
+    """The issue's targets against the measured values (reported, never asserted).
+
+    Targets: contact F1 >= 0.95 (classifier on encoded latents); the model's latent rollout error
+    at the longest horizon <= 0.7 x the black box's, mean over seeds with non-overlapping 95 %
+    intervals (checked on the raw eq. 19 error and, as a scale-free check, on the error divided
+    by each model's latent variance); decoded object-mask IoU >= 0.7 at `t_mask_s`; probe object
+    position error <= 1 cm at `t_probe_s`.
+
+    Returns:
+      rows {"target", "measured", "status": "pass" | "fail" | "n/a", "note"}.
+    """
+    rows: list[dict[str, Any]] = []
+    sp = agg.get("splits", {}).get(split, {})
+    hs = agg["horizons_s"]
+    mod, base = sp.get(model), sp.get(baseline)
+
+    def per_h(entry, metric, i):
+        if entry is None or metric not in entry["per_horizon"]:
+            return None
+        e = entry["per_horizon"][metric]
+        return e["mean"][i], e["lo"][i], e["hi"][i], e["n"]
+
+    def threshold_row(name, val, ok_fn, note=""):
+        if val is None:
+            rows.append({"target": name, "measured": "not measured", "status": "n/a",
+                         "note": note})
+            return
+        mean, lo, hi = val[0], val[1], val[2]
+        status = "pass" if ok_fn(mean) else "fail"
+        rows.append({"target": name, "measured": _cell(mean, lo, hi), "status": status,
+                     "note": note or (f"{val[3]} seed(s)" if len(val) > 3 else "")})
+
+    f1 = None
+    if mod is not None and "contact_f1_encoded" in mod["scalars"]:
+        s = mod["scalars"]["contact_f1_encoded"]
+        f1 = (s["mean"], s["lo"], s["hi"], s["n"])
+    threshold_row(f"{model}: contact F1 >= 0.95", f1, lambda v: v >= 0.95)
+
+    last = len(hs) - 1
+    for metric, label in (("latent_err", "raw"), ("latent_err_rel", "scale-normalised")):
+        a, b = per_h(mod, metric, last), per_h(base, metric, last)
+        name = (f"{model} latent rollout error ({label}) at {hs[last]:.3g} s <= 0.7 x "
+                f"{baseline}'s, non-overlapping 95% CIs")
+        if a is None or b is None:
+            rows.append({"target": name, "measured": "not measured", "status": "n/a",
+                         "note": ""})
+            continue
+        ratio = a[0] / b[0] if b[0] > 0 else math.inf
+        n = min(a[3], b[3])
+        measured = f"{_cell(*a[:3])} vs {_cell(*b[:3])} (ratio {_fmt(ratio)})"
+        if n < 2:
+            status, note = ("n/a", f"{n} seed: no interval, ratio only "
+                            f"({'meets' if ratio <= 0.7 else 'misses'} 0.7)")
+        else:
+            apart = a[2] < b[1]
+            status = "pass" if ratio <= 0.7 and apart else "fail"
+            note = f"{n} seeds; intervals {'do not overlap' if apart else 'overlap'}"
+        rows.append({"target": name, "measured": measured, "status": status, "note": note})
+
+    i_mask = horizon_index(hs, t_mask_s)
+    threshold_row(f"{model}: object-mask IoU >= 0.7 at {hs[i_mask]:.3g} s",
+                  per_h(mod, "iou_e", i_mask), lambda v: v >= 0.7)
+    i_probe = horizon_index(hs, t_probe_s)
+    threshold_row(f"{model}: probe object-position error <= 1 cm at {hs[i_probe]:.3g} s",
+                  per_h(mod, "object_pos_cm", i_probe), lambda v: v <= 1.0)
+    return rows
+
+
+# ---------------------------------------------------------------------------- markdown
+
+
+def _table_horizons(hs: Sequence[float], wanted: Sequence[float] = (0.25, 0.5, 1.0, 2.0)
+                    ) -> list[int]:
+    idx = []
+    for t in wanted:
+        if t <= hs[-1] + 1e-9:
+            i = horizon_index(hs, t)
+            if i not in idx and i > 0:
+                idx.append(i)
+    if len(hs) - 1 not in idx:
+        idx.append(len(hs) - 1)
+    return idx
+
+
+def markdown_report(agg: Mapping[str, Any], targets: Sequence[Mapping[str, Any]],
+                    meta: Mapping[str, Any], plots: Mapping[str, str],
+                    videos: Sequence[str]) -> str:
+    """The report as markdown text (tables of mean [95 % CI] over seeds)."""
+    hs = agg["horizons_s"]
+    idx = _table_horizons(hs)
+    lines = ["# contactjax evaluation report", ""]
+    for k, v in meta.items():
+        lines.append(f"- **{k}**: {v}")
+    lines += ["", "Cells are the mean over seeds with Student's t 95% interval in brackets; a "
+              "cell without brackets comes from a single seed (no interval can be formed). Every "
+              "rollout starts from the encoding of x(t_0) only and sees no later image.", ""]
+    lines += ["## Targets", "", "| target | measured | status | note |", "|---|---|---|---|"]
+    for r in targets:
+        lines.append(f"| {r['target']} | {r['measured']} | **{r['status']}** | {r['note']} |")
+    for split, variants in agg["splits"].items():
+        lines += ["", f"## {SPLIT_TITLES.get(split, split)}", ""]
+        seeds = {v: e["n_seeds"] for v, e in variants.items()}
+        lines.append("Seeds per model: " + ", ".join(f"{v}: {n}" for v, n in seeds.items()) +
+                     (" (1 seed: no interval)" if min(seeds.values()) < 2 else ""))
+        lines += ["", "| model | metric | " + " | ".join(f"{hs[i]:.3g} s" for i in idx) + " |",
+                  "|---|---|" + "---|" * len(idx)]
+        for metric in TABLE_METRICS:
+            label, unit, _ = METRICS[metric]
+            for var, e in variants.items():
+                if metric not in e["per_horizon"]:
+                    continue
+                m = e["per_horizon"][metric]
+                cells = [_cell(m["mean"][i], m["lo"][i], m["hi"][i]) for i in idx]
+                lines.append(f"| {var} | {label}{f' ({unit})' if unit else ''} | " +
+                             " | ".join(cells) + " |")
+        lines += ["", "| model | " + " | ".join(SCALAR_LABELS) + " |",
+                  "|---|" + "---|" * len(SCALAR_LABELS)]
+        for var, e in variants.items():
+            cells = []
+            for k in SCALAR_LABELS:
+                s = e["scalars"].get(k)
+                cells.append(_cell(s["mean"], s["lo"], s["hi"]) if s else "")
+            lines.append(f"| {var} | " + " | ".join(cells) + " |")
+        lines += ["", "Scalar columns: " + "; ".join(f"{k} = {v}" for k, v in
+                                                    SCALAR_LABELS.items()) + "."]
+    if plots:
+        lines += ["", "## Plots", ""]
+        for name, path in plots.items():
+            lines += [f"![{name}]({path})", ""]
+    if videos:
+        lines += ["## Videos", "", "Ground truth (top) and decoded rollout (bottom): RGB input, "
+                  "manipulator mask, object mask, manipulator flow, object flow.", ""]
+        lines += [f"- [{Path(v).name}]({v})" for v in videos]
+    return "\n".join(lines) + "\n"
+
+
+# ---------------------------------------------------------------------------- plots
+
+
+def plot_metric(agg: Mapping[str, Any], split: str, metric: str, path: str | Path) -> Path:
+    """Error (or score) vs horizon, one line per model with its 95 % band, as a PNG."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    hs = np.asarray(agg["horizons_s"])
+    label, unit, lower = METRICS.get(metric, (metric, "", True))
+    fig, ax = plt.subplots(figsize=(6.0, 3.8), dpi=110)
+    for var, e in agg["splits"][split].items():
+        if metric not in e["per_horizon"]:
+            continue
+        m = e["per_horizon"][metric]
+        mean = np.asarray(m["mean"], np.float64)
+        lo, hi = np.asarray(m["lo"], np.float64), np.asarray(m["hi"], np.float64)
+        style = "--" if ("@" in var or "hard" in var) else "-"
+        (line,) = ax.plot(hs, mean, style, label=f"{var} (n={m['n']})")
+        if np.all(np.isfinite(lo)):
+            ax.fill_between(hs, lo, hi, color=line.get_color(), alpha=0.2)
+    ax.set_xlabel("horizon after t_0 (s of simulated time)")
+    ax.set_ylabel(f"{label}{f' ({unit})' if unit else ''}", fontsize=8)
+    ax.set_title(f"{SPLIT_TITLES.get(split, split).split(' (')[0]}: {label}", fontsize=9)
+    if lower:
+        finite = [np.asarray(e["per_horizon"][metric]["mean"]) for e in
+                  agg["splits"][split].values() if metric in e["per_horizon"]]
+        pos = np.concatenate(finite) if finite else np.array([])
+        pos = pos[np.isfinite(pos) & (pos > 0)]
+        if pos.size and pos.max() / max(pos.min(), 1e-12) > 100:
+            ax.set_yscale("log")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=6, loc="best")
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path)
+    plt.close(fig)
+    return path
+
+
+# ---------------------------------------------------------------------------- videos
+
+
+def flow_to_rgb(flow: np.ndarray, max_mag: float) -> np.ndarray:
+    """HSV-wheel colour coding of flow (hue = direction, value = |flow| / max_mag), uint8.
+
+    The usual optical-flow visualisation (Baker et al., IJCV 2011). flow: [..., 2] -> [..., 3].
+    """
+    flow = np.asarray(flow, np.float64)
+    mag = np.hypot(flow[..., 0], flow[..., 1])
+    h = (np.arctan2(flow[..., 1], flow[..., 0]) / (2 * np.pi)) % 1.0
+    v = np.clip(mag / max(max_mag, 1e-9), 0.0, 1.0)
+    # HSV -> RGB with s = 1 (Smith 1978)
+    i = np.floor(h * 6.0).astype(int) % 6
+    f = h * 6.0 - np.floor(h * 6.0)
+    p, q, t = np.zeros_like(v), v * (1 - f), v * f
+    choices = [(v, t, p), (q, v, p), (p, v, t), (p, q, v), (t, p, v), (v, p, q)]
+    rgb = np.zeros(flow.shape[:-1] + (3,))
+    for k, (r, g, b) in enumerate(choices):
+        sel = i == k
+        rgb[sel] = np.stack([r[sel], g[sel], b[sel]], axis=-1)
+    return np.round(rgb * 255).astype(np.uint8)
+
+
+def _gray(mask: np.ndarray) -> np.ndarray:
+    m = np.clip(np.asarray(mask, np.float64), 0.0, 1.0)
+    return np.repeat(np.round(m * 255).astype(np.uint8)[..., None], 3, axis=-1)
+
+
+def rollout_frames(rgb: np.ndarray, gt: Mapping[str, np.ndarray], pred: Mapping[str, np.ndarray],
+                   *, scale: int = 2) -> np.ndarray:
+    """Video frames comparing ground truth (top row) and a decoded rollout (bottom row).
+
+    Args:
+      rgb: [T, Hh, Wh, 3] float in [0, 1] (or uint8): the camera image at each window time.
+      gt, pred: {"mask_m", "mask_e": [T, Hh, Wh] in [0, 1] (pred: probabilities),
+        "flow_m", "flow_e": [T, Hh, Wh, 2] px per window interval}.
+      scale: nearest-neighbour upscaling for legibility.
+
+    Returns:
+      [T, 2 Hh scale, 5 Wh scale, 3] uint8; the bottom-left panel repeats the image at t_0
+      (the only image the rollout saw).
+    """
+    rgb = np.asarray(rgb)
+    rgb8 = rgb if rgb.dtype == np.uint8 else np.round(np.clip(rgb, 0, 1) * 255).astype(np.uint8)
+    flows = np.concatenate([np.asarray(gt["flow_m"]), np.asarray(gt["flow_e"])])
+    mag = np.hypot(flows[..., 0], flows[..., 1])
+    top = float(np.percentile(mag[mag > 0], 99)) if np.any(mag > 0) else 1.0
+    out = []
+    for t in range(rgb8.shape[0]):
+        rows = []
+        for src, first in ((gt, rgb8[t]), (pred, rgb8[0])):
+            panels = [first, _gray(src["mask_m"][t]), _gray(src["mask_e"][t]),
+                      flow_to_rgb(src["flow_m"][t], top), flow_to_rgb(src["flow_e"][t], top)]
+            rows.append(np.concatenate(panels, axis=1))
+        frame = np.concatenate(rows, axis=0)
+        out.append(np.repeat(np.repeat(frame, scale, axis=0), scale, axis=1))
+    return np.stack(out)
+
+
+def write_video(path: str | Path, frames: np.ndarray, fps: float = 10.0) -> Path:
+    """Writes uint8 frames [T, H, W, 3] as a GIF (or MP4 when imageio's ffmpeg plugin exists)."""
+    import imageio.v3 as iio
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    if path.suffix == ".gif":
+        iio.imwrite(path, frames, duration=1000.0 / fps, loop=0)
+    else:
+        iio.imwrite(path, frames, fps=fps)
+    return path
+
+
+# ---------------------------------------------------------------------------- everything
+
+
+def _json_safe(obj: Any) -> Any:
+    if isinstance(obj, dict):
+        return {str(k): _json_safe(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [_json_safe(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return _json_safe(obj.tolist())
+    if isinstance(obj, np.generic):
+        obj = obj.item()
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return None if math.isnan(obj) else ("inf" if obj > 0 else "-inf")
+    return obj
+
+
+def write_report(out_dir: str | Path, runs: Sequence[Mapping[str, Any]], *,
+                 meta: Mapping[str, Any] | None = None,
+                 videos: Sequence[str | Path] = ()) -> dict[str, Path]:
+    """Aggregates runs and writes report.md, results.json and plots/*.png into out_dir.
+
+    Args:
+      out_dir: output directory (created).
+      runs: per-run results (module docstring).
+      meta: facts printed at the top (configs, device, dates).
+      videos: already written video files (linked relative to out_dir).
+
+    Returns:
+      {"report": path, "json": path, "plots": [paths]...} as a dict of Paths.
+
+    Raises:
+      ValueError: see `aggregate`.
+    """
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    agg = aggregate(runs)
+    targets = check_targets(agg)
+    plots: dict[str, str] = {}
+    paths: dict[str, Any] = {"plots": []}
+    for split in agg["splits"]:
+        for metric in PLOT_METRICS:
+            if not any(metric in e["per_horizon"] for e in agg["splits"][split].values()):
+                continue
+            p = plot_metric(agg, split, metric, out / "plots" / f"{split}_{metric}.png")
+            plots[f"{split}: {metric}"] = str(p.relative_to(out))
+            paths["plots"].append(p)
+    rel_videos = []
+    for v in videos:
+        v = Path(v)
+        rel_videos.append(str(v.relative_to(out)) if v.is_relative_to(out) else str(v))
+    text = markdown_report(agg, targets, dict(meta or {}), plots, rel_videos)
+    (out / "report.md").write_text(text)
+    payload = {"meta": dict(meta or {}), "targets": targets, "aggregate": agg,
+               "runs": list(runs)}
+    (out / "results.json").write_text(json.dumps(_json_safe(payload), indent=1))
+    paths["report"] = out / "report.md"
+    paths["json"] = out / "results.json"
+    return paths
+
+
+__all__ = ["METRICS", "aggregate", "check_targets", "flow_to_rgb", "horizon_index",
+           "markdown_report", "plot_metric", "rollout_frames", "write_report", "write_video"]

@@ -1,0 +1,101 @@
+"""The report from synthetic model outputs: aggregation, targets, files."""
+
+import json
+import math
+
+import imageio.v3 as iio
+import numpy as np
+import pytest
+import scipy.stats as st
+
+from contactjax.eval import report as R
+
+HS = [0.0, 0.5, 1.0, 1.5, 2.0]
+
+
+def _run(kind, seed, scale, iou=0.8, f1=0.97, pos=0.5):
+    rng = np.random.default_rng(seed)
+    h = np.asarray(HS)
+    ph = {"latent_err": (scale * h * (1 + 0.05 * rng.standard_normal())).tolist(),
+          "latent_err_rel": (0.1 * scale * h).tolist(),
+          "iou_e": np.full(len(HS), iou + 0.01 * seed).tolist(),
+          "object_pos_cm": np.full(len(HS), pos).tolist(),
+          "epe_e": (h + 0.1).tolist()}
+    sc = {"contact_f1_encoded": f1, "diverged_fraction": 0.0, "n_windows": 8}
+    splits = {"in_distribution": {kind: {"per_horizon": ph, "scalars": sc},
+                                  f"DMDc @ {kind}": {"per_horizon": ph, "scalars": sc}},
+              "ood": {kind: {"per_horizon": ph, "scalars": sc}}}
+    return {"run": f"{kind}_{seed}", "kind": kind, "seed": seed, "horizons_s": HS,
+            "splits": splits}
+
+
+def _runs(res_scale=1.0, bb_scale=3.0):
+    return ([_run("residual", s, res_scale) for s in range(3)] +
+            [_run("blackbox", 10 + s, bb_scale) for s in range(3)])
+
+
+def test_aggregate_matches_scipy_t_interval():
+    runs = _runs()
+    agg = R.aggregate(runs)
+    e = agg["splits"]["in_distribution"]["residual"]["per_horizon"]["latent_err"]
+    vals = [r["splits"]["in_distribution"]["residual"]["per_horizon"]["latent_err"][4]
+            for r in runs[:3]]
+    lo, hi = st.t.interval(0.95, 2, loc=np.mean(vals), scale=st.sem(vals))
+    assert e["mean"][4] == pytest.approx(np.mean(vals))
+    assert (e["lo"][4], e["hi"][4]) == (pytest.approx(lo), pytest.approx(hi))
+    assert e["n"] == 3
+    assert agg["splits"]["in_distribution"]["residual"]["scalars"]["n_windows"]["mean"] == 8
+
+
+def test_targets_pass_and_fail():
+    statuses = [r["status"] for r in R.check_targets(R.aggregate(_runs()))]
+    assert statuses == ["pass", "pass", "pass", "pass", "pass"]
+    bad = R.check_targets(R.aggregate(_runs(res_scale=1.0, bb_scale=1.1)))
+    assert [r["status"] for r in bad][1:3] == ["fail", "fail"]  # ratio ~0.9
+    low = [_run("residual", s, 1.0, iou=0.5, f1=0.9, pos=2.0) for s in range(3)]
+    rows = R.check_targets(R.aggregate(low + [_run("blackbox", 9, 3.0)]))
+    assert [r["status"] for r in rows] == ["fail", "n/a", "n/a", "fail", "fail"]
+    assert "1 seed" in rows[1]["note"]
+
+
+def test_single_seed_has_no_interval():
+    agg = R.aggregate([_run("residual", 0, 1.0)])
+    e = agg["splits"]["in_distribution"]["residual"]["per_horizon"]["latent_err"]
+    assert math.isnan(e["lo"][2]) and math.isnan(e["hi"][2])
+    assert "[" not in R._cell(e["mean"][2], e["lo"][2], e["hi"][2])
+
+
+def test_write_report_files(tmp_path):
+    t, hh, ww = 4, 8, 8
+    rng = np.random.default_rng(0)
+    gt = {"mask_m": rng.random((t, hh, ww)) > 0.5, "mask_e": rng.random((t, hh, ww)) > 0.5,
+          "flow_m": rng.normal(size=(t, hh, ww, 2)), "flow_e": rng.normal(size=(t, hh, ww, 2))}
+    frames = R.rollout_frames(rng.random((t, hh, ww, 3)), gt, gt, scale=2)
+    assert frames.shape == (t, 2 * hh * 2, 5 * ww * 2, 3) and frames.dtype == np.uint8
+    vid = R.write_video(tmp_path / "videos" / "residual.gif", frames)
+    assert iio.imread(vid, index=None).shape[0] == t
+    paths = R.write_report(tmp_path, _runs(), meta={"preset": "synthetic"}, videos=[vid])
+    text = paths["report"].read_text()
+    assert "## Targets" in text and "videos/residual.gif" in text and "Out of distribution" in text
+    data = json.loads(paths["json"].read_text())
+    assert len(data["runs"]) == 6 and data["targets"][0]["status"] == "pass"
+    assert all(p.exists() and p.stat().st_size > 1000 for p in paths["plots"])
+
+
+def test_flow_colours():
+    # +u is red, +v (down in the image) is hue 1/4: yellow-green; zero flow is black
+    rgb = R.flow_to_rgb(np.array([[1.0, 0.0], [0.0, 1.0], [0.0, 0.0]]), 1.0)
+    np.testing.assert_array_equal(rgb[0], [255, 0, 0])
+    np.testing.assert_array_equal(rgb[1], [128, 255, 0])
+    np.testing.assert_array_equal(rgb[2], [0, 0, 0])
+
+
+def test_errors():
+    with pytest.raises(ValueError, match="at least one"):
+        R.aggregate([])
+    r = _run("residual", 0, 1.0)
+    other = dict(_run("blackbox", 1, 1.0), horizons_s=[0.0, 1.0])
+    with pytest.raises(ValueError, match="other horizons"):
+        R.aggregate([r, other])
+    with pytest.raises(ValueError, match="no 'splits'"):
+        R.aggregate([{"run": "x", "kind": "residual", "horizons_s": HS}])
