@@ -239,6 +239,9 @@ class RenderConfig:
     capsule_segments: int = 16
     table_half_extent: float = 0.6
     table_checker: float = 0.05  # checkerboard square (m) so motion is visible in RGB
+    znear: float = 0.01  # depth range (m) of the rasterizer; nearer/farther surfaces are clipped
+    zfar: float = 50.0
+    tri_block: int = 1024  # triangles per reduction block (bounds the [pixels, triangles] block)
 
     def __post_init__(self):
         o = "RenderConfig"
@@ -260,6 +263,9 @@ class RenderConfig:
         _check_int(o, "capsule_segments", self.capsule_segments, 4, 128)
         _check_range(o, "table_half_extent", self.table_half_extent, 0.05, 10.0)
         _check_range(o, "table_checker", self.table_checker, 1e-3, 10.0)
+        _check_range(o, "znear", self.znear, 0.0, 10.0, lo_open=True)
+        _check_range(o, "zfar", self.zfar, self.znear, 1e4, lo_open=True)
+        _check_int(o, "tri_block", self.tri_block, 1, 1 << 20)
 
     @property
     def n_channels(self) -> int:
