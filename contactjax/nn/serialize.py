@@ -70,7 +70,7 @@ def _leaf_array(path: str, leaf: Any) -> np.ndarray:
         raise TypeError(f"save: leaf {path} is a typed PRNG key; store "
                         f"jax.random.key_data(key) instead")
     arr = np.asarray(jax.device_get(leaf))
-    if arr.dtype == object:
+    if arr.dtype.kind in "OUSMm":  # objects, strings, dates: not numeric arrays
         raise TypeError(f"save: leaf {path} is not an array (got {type(leaf).__name__})")
     return arr  # tobytes() below writes C order whatever the strides
 
