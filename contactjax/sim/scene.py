@@ -114,6 +114,7 @@ FINGER_RADIUS = 0.01
 FINGER_MASS = 0.05
 FINGER_RANGE = 2.2  # rad: the hinge limit keeps the finger from swinging through the pusher
 TOUCH_RADIUS = 0.016  # touch-sensor site around the fingertip (> FINGER_RADIUS)
+TOUCH_LENGTH = 0.07  # the touch site covers the finger's lower 7 cm (where objects are met)
 # Centring springs on the slides: full control holds the pusher XY_REACH from the centre in x/y
 # and Z_REACH in z, so random controls keep everything inside the camera's view.
 XY_REACH = 0.2
@@ -313,7 +314,8 @@ def _scene_xml(config, mesh_data: dict) -> str:
               size="{FINGER_RADIUS}" mass="{FINGER_MASS}" rgba="0.15 0.7 0.3 1"
               contype="{f_ct}" conaffinity="{f_ca}" friction="0.5 0.005 0.0001" condim="3"/>
         <site name="ft" pos="0 0 0" size="0.005"/>
-        <site name="tip" pos="0 0 {-FINGER_LENGTH}" size="{TOUCH_RADIUS}" type="sphere"/>
+        <site name="tip" type="capsule" size="{TOUCH_RADIUS}"
+              fromto="0 0 {TOUCH_LENGTH - FINGER_LENGTH} 0 0 {-FINGER_LENGTH}"/>
       </body>
     </body>
     {' '.join(objects)}

@@ -1,0 +1,598 @@
+"""Batched MJX rollouts of the pusher scene: randomized trajectories, sensors, contact labels.
+
+`simulate(key, config, n_traj, n_frames)` samples per-trajectory object sizes, masses, frictions,
+initial poses and control plans, then runs `jit(vmap(lax.scan(...)))` on the default device:
+physics at 1 / timestep Hz, one recorded frame every `frame_skip` steps, controls held in between.
+
+Timing convention: frame t records the state (qpos_t, qvel_t) and every quantity derived from it
+(body poses and velocities, geom poses, contacts, sensors) together with the control ctrl_t that is
+applied from frame t to t + 1. Acceleration-stage sensors (force, torque, touch) therefore
+describe the state at frame t under ctrl_t. This is what MuJoCo's `mj_step` computes in its
+forward pass before integrating, so no extra `forward` call is needed: the state is saved before
+the first physics step of each frame and the derived fields are read from that step's output.
+
+Contact label (`contact`): the proposal's force/torque rule. The finger's force sensor measures
+the force F_s its parent exerts on it. Newton's law for the finger, m (a_c - g) = F_s + F_c,
+gives the contact force F_c = m (a_c - g) - F_s, where the no-contact baseline m (a_c - g) follows
+from the finger's own kinematics (its centre-of-mass acceleration a_c, as a real robot would get
+from its encoders, and its known mass). The label is |F_c| > SimConfig.contact_threshold, or with
+`contact_label="touch"` the fingertip touch sensor > touch_threshold.
+
+Divergence: each trajectory gets `status` bit flags (STATUS_NAN, STATUS_BLOWUP,
+STATUS_OFF_TABLE); `simulate` returns every trajectory (none is dropped) and warns with the counts
+of flagged ones (`on_failure="raise"` raises instead); `Trajectories.summary()` gives the counts.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+import warnings
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+from mujoco import mjx
+
+from contactjax._types import Array, PRNGKey
+from contactjax.sim import controls
+from contactjax.sim.scene import REF_DZ, XY_REACH, Scene, build_scene
+
+STATUS_OK = 0
+STATUS_NAN = 1  # a non-finite qpos/qvel
+STATUS_BLOWUP = 2  # |qvel| above BLOWUP_QVEL
+STATUS_OFF_TABLE = 4  # an object left the workspace disc or fell below the table
+STATUS_FLAGS = {"nan": STATUS_NAN, "blowup": STATUS_BLOWUP, "off_table": STATUS_OFF_TABLE}
+BLOWUP_QVEL = 100.0  # m/s or rad/s: far beyond anything the actuators can produce
+FALL_Z = -0.05  # an object centre below this (m) has left the table
+
+# pusher start: on a ring around the origin, at the best of a few candidate angles (most clearance
+# from the objects)
+PUSHER_RING = (0.12, 0.18)
+PUSHER_CANDIDATES = 8
+FINGER_START = 0.3  # rad, initial finger angle drawn from [-FINGER_START, FINGER_START]
+
+
+class TrajParams(NamedTuple):
+    """Per-trajectory randomization (one trajectory; batch axes lead when batched).
+
+    Fields:
+      obj_size: [n_obj, 3] geom_size of each object (box half sizes; sphere (r, 0, 0); capsule
+        (r, half_len, 0); mesh: nominal, fixed).
+      obj_mass: [n_obj] kg; obj_inertia: [n_obj, 3] principal inertia (body inertial frame).
+      obj_friction: [n_obj] sliding friction coefficient.
+      qpos0: [nq] initial position; qvel0: [nv] initial velocity.
+      plan: the ControlPlan.
+    """
+
+    obj_size: Array
+    obj_mass: Array
+    obj_inertia: Array
+    obj_friction: Array
+    qpos0: Array
+    qvel0: Array
+    plan: controls.ControlPlan
+
+
+class Trajectories(NamedTuple):
+    """Simulated trajectories, N trajectories by T frames (see the module docstring for timing).
+
+    Fields:
+      time: [T] seconds since the start.
+      qpos: [N, T, nq]; qvel: [N, T, nv]; ctrl: [N, T, 5] (applied from frame t to t + 1).
+      xpos: [N, T, nbody, 3], xquat: [N, T, nbody, 4] world pose of each body frame (wxyz).
+      lin_vel: [N, T, nbody, 3] world linear velocity of each body frame's origin; ang_vel:
+        [N, T, nbody, 3] world angular velocity; a point p of a body moves with
+        lin_vel + ang_vel x (p - xpos).
+      geom_xpos: [N, T, ngeom, 3], geom_xmat: [N, T, ngeom, 3, 3] world geom poses.
+      geom_size: [N, ngeom, 3] per-trajectory geom sizes.
+      force: [N, T, 3], torque: [N, T, 3] finger force/torque sensor (site frame); touch: [N, T].
+      force_residual: [N, T, 3] contact force on the finger, world frame (sensor minus baseline).
+      contact_true: [N, T] bool, finger-object contact in MJX's contact list.
+      contact: [N, T] bool, the label (SimConfig.contact_label rule).
+      status: [N] int32 bit flags STATUS_*.
+    """
+
+    time: Array
+    qpos: Array
+    qvel: Array
+    ctrl: Array
+    xpos: Array
+    xquat: Array
+    lin_vel: Array
+    ang_vel: Array
+    geom_xpos: Array
+    geom_xmat: Array
+    geom_size: Array
+    force: Array
+    torque: Array
+    touch: Array
+    force_residual: Array
+    contact_true: Array
+    contact: Array
+    status: Array
+
+    def summary(self) -> dict[str, int]:
+        """Counts of trajectories: total, ok, and per status flag."""
+        status = np.asarray(self.status)
+        out = {"total": int(status.size), "ok": int((status == STATUS_OK).sum())}
+        for name, bit in STATUS_FLAGS.items():
+            out[name] = int(((status & bit) != 0).sum())
+        return out
+
+
+# ---------------------------------------------------------------------------- static description
+
+
+class _Static(NamedTuple):
+    """Hashable static facts of a scene used inside the traced rollout."""
+
+    kinds: tuple[str, ...]
+    size_ranges: tuple[tuple[float, float], ...]
+    capsule_aspect: tuple[float, ...]
+    mass_ranges: tuple[tuple[float, float], ...]
+    friction_ranges: tuple[tuple[float, float], ...]
+    xy_ranges: tuple[tuple[float, float], ...]
+    yaw_ranges: tuple[tuple[float, float], ...]
+    rest_z: tuple[float, ...]  # mesh objects: body z resting on the table
+    object_bodies: tuple[int, ...]
+    object_geoms: tuple[int, ...]
+    object_qpos_adr: tuple[int, ...]
+    object_dof_adr: tuple[int, ...]
+    inertia_perm: tuple[tuple[int, int, int], ...]  # geom-frame axis of each body inertia axis
+    mesh_inertia: tuple[tuple[float, float, float], ...]
+    mesh_invweight: tuple[tuple[float, float], ...]  # nominal body_invweight0 * nominal mass
+    pusher_qpos_adr: tuple[int, ...]
+    pusher_dof_adr: tuple[int, ...]
+    finger_qpos_adr: int
+    finger_dof_adr: int
+    finger_body: int
+    finger_geom: int
+    finger_site: int
+    finger_mass: float
+    force_adr: int
+    torque_adr: int
+    touch_adr: int
+    nq: int
+    nv: int
+    frame_skip: int
+    frame_dt: float
+    push_gain: float
+    contact_label: str
+    contact_threshold: float
+    touch_threshold: float
+    workspace_radius: float
+    control: object
+
+
+def _static(scene: Scene) -> _Static:
+    m, c = scene.model, scene.config
+    perms, mesh_inertia, mesh_iw, rest_z = [], [], [], []
+    for i, o in enumerate(c.objects):
+        b, g = int(scene.object_bodies[i]), int(scene.object_geoms[i])
+        # body inertial frame vs geom frame: a permutation for the symmetric primitives
+        rg, rb = np.zeros(9), np.zeros(9)
+        mujoco.mju_quat2Mat(rg, m.geom_quat[g])
+        mujoco.mju_quat2Mat(rb, m.body_iquat[b])
+        rel = rb.reshape(3, 3).T @ rg.reshape(3, 3)  # geom axes expressed in the inertial frame
+        perms.append(tuple(int(k) for k in np.abs(rel).argmax(axis=1)))
+        mass = float(m.body_mass[b])
+        mesh_inertia.append(tuple(float(x) for x in scene.object_mesh_inertia[i]))
+        mesh_iw.append(tuple(float(x) * mass for x in m.body_invweight0[b]))
+        rest_z.append(float(m.body_pos[b, 2]) - REF_DZ * i if o.kind == "mesh" else 0.0)
+    jnt = lambda n: mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, n)
+    return _Static(
+        kinds=tuple(o.kind for o in c.objects),
+        size_ranges=tuple(o.size_range for o in c.objects),
+        capsule_aspect=tuple(o.capsule_aspect for o in c.objects),
+        mass_ranges=tuple(o.mass_range for o in c.objects),
+        friction_ranges=tuple(o.friction_range for o in c.objects),
+        xy_ranges=tuple(o.xy_range for o in c.objects),
+        yaw_ranges=tuple(o.yaw_range for o in c.objects),
+        rest_z=tuple(rest_z),
+        object_bodies=tuple(int(x) for x in scene.object_bodies),
+        object_geoms=tuple(int(x) for x in scene.object_geoms),
+        object_qpos_adr=tuple(int(x) for x in scene.object_qpos_adr),
+        object_dof_adr=tuple(int(x) for x in scene.object_dof_adr),
+        inertia_perm=tuple(perms),
+        mesh_inertia=tuple(mesh_inertia),
+        mesh_invweight=tuple(mesh_iw),
+        pusher_qpos_adr=tuple(int(x) for x in scene.pusher_qpos_adr),
+        pusher_dof_adr=tuple(int(m.jnt_dofadr[jnt(n)]) for n in ("x", "y", "z", "yaw")),
+        finger_qpos_adr=scene.finger_qpos_adr,
+        finger_dof_adr=int(m.jnt_dofadr[jnt("finger")]),
+        finger_body=scene.finger_body,
+        finger_geom=scene.finger_geom,
+        finger_site=scene.finger_site,
+        finger_mass=float(m.body_mass[scene.finger_body]),
+        force_adr=scene.force_adr,
+        torque_adr=scene.torque_adr,
+        touch_adr=scene.touch_adr,
+        nq=m.nq,
+        nv=m.nv,
+        frame_skip=c.frame_skip,
+        frame_dt=c.frame_dt,
+        push_gain=c.control.push_gain,
+        contact_label=c.contact_label,
+        contact_threshold=c.contact_threshold,
+        touch_threshold=c.touch_threshold,
+        workspace_radius=c.workspace_radius,
+        control=c.control,
+    )
+
+
+# ---------------------------------------------------------------------------- randomization
+
+
+def _capsule_inertia(r, h, mass):
+    """Principal inertia (Ixx = Iyy, Izz about the axis) of a capsule, radius r, half-length h.
+
+    MuJoCo's model: a solid cylinder of height 2h plus two solid hemispheres, the hemispheres'
+    transverse inertia taken about the centre with offset h + 3r/8 (as in MuJoCo's compiler).
+    """
+    height = 2.0 * h
+    v_cyl = math.pi * r * r * height
+    v_sph = 4.0 / 3.0 * math.pi * r ** 3
+    rho = mass / (v_cyl + v_sph)
+    m_cyl, m_sph = rho * v_cyl, rho * v_sph
+    i_axis = m_cyl * r * r / 2 + m_sph * 2 * r * r / 5
+    i_trans = (m_cyl * (3 * r * r + height * height) / 12
+               + m_sph * (2 * r * r / 5 + height * height / 4 + 3 * height * r / 8))
+    return jnp.stack([i_trans, i_trans, i_axis])
+
+
+def _geom_inertia(kind: str, size: Array, mass: Array, mesh_inertia) -> Array:
+    """[3] principal inertia in the geom frame of a solid primitive of this size and mass."""
+    if kind == "box":
+        a2 = size * size
+        return mass / 3.0 * jnp.stack([a2[1] + a2[2], a2[0] + a2[2], a2[0] + a2[1]])
+    if kind == "sphere":
+        return jnp.full(3, 0.4 * mass * size[0] ** 2)
+    if kind == "capsule":
+        return _capsule_inertia(size[0], size[1], mass)
+    return mass * jnp.asarray(mesh_inertia)
+
+
+def _rbound(kind: str, size: Array, nominal: Array) -> Array:
+    if kind == "box":
+        return jnp.linalg.norm(size)
+    if kind == "sphere":
+        return size[0]
+    if kind == "capsule":
+        return size[0] + size[1]
+    return nominal
+
+
+def _sample_size(key, kind, lo_hi, aspect, nominal):
+    lo, hi = lo_hi
+    if kind == "box":
+        return jax.random.uniform(key, (3,), minval=lo, maxval=hi)
+    if kind == "sphere":
+        return jnp.stack([jax.random.uniform(key, (), minval=lo, maxval=hi), 0.0, 0.0])
+    if kind == "capsule":
+        k1, k2 = jax.random.split(key)
+        r = jax.random.uniform(k1, (), minval=lo, maxval=hi)
+        h = jax.random.uniform(k2, (), minval=lo * aspect, maxval=hi * aspect)
+        return jnp.stack([r, h, 0.0])
+    return jnp.asarray(nominal, jnp.float32)
+
+
+def _rest_height(kind: str, size: Array, rest_z: float) -> Array:
+    if kind == "box":
+        return size[2]
+    if kind in ("sphere", "capsule"):  # the capsule lies on its side
+        return size[0]
+    return jnp.asarray(rest_z)
+
+
+def sample_params(key: PRNGKey, scene: Scene, n_frames: int) -> TrajParams:
+    """Samples one trajectory's randomization (use `jax.vmap` over keys for a batch).
+
+    Objects: size, mass, friction, xy and yaw uniform within their ObjectConfig ranges, resting on
+    the table; with several objects the x range is split into equal bins, one object per bin, so
+    they do not overlap. Pusher: on a ring around the origin at the candidate angle farthest from
+    every object, random yaw and finger angle, at rest.
+
+    Args:
+      key: PRNG key.
+      scene: the Scene (static).
+      n_frames: T, length of the control plan.
+
+    Returns:
+      TrajParams of one trajectory.
+    """
+    st = _static(scene)
+    return _sample_params(key, st, jnp.asarray(scene.model.qpos0, jnp.float32),
+                          jnp.asarray(scene.model.geom_size, jnp.float32), n_frames)
+
+
+def _sample_params(key, st: _Static, qpos_ref, geom_size_ref, n_frames) -> TrajParams:
+    n_obj = len(st.kinds)
+    keys = jax.random.split(key, 4 + n_obj)
+    k_plan, k_ring, k_angle, k_pose = keys[:4]
+    sizes, masses, inertias, frictions, xys, rb = [], [], [], [], [], []
+    qpos = qpos_ref
+    for i in range(n_obj):
+        ks = jax.random.split(keys[4 + i], 5)
+        kind = st.kinds[i]
+        size = _sample_size(ks[0], kind, st.size_ranges[i], st.capsule_aspect[i],
+                            geom_size_ref[st.object_geoms[i]])
+        mass = jax.random.uniform(ks[1], (), minval=st.mass_ranges[i][0],
+                                  maxval=st.mass_ranges[i][1])
+        inertia_geom = _geom_inertia(kind, size, mass, st.mesh_inertia[i])
+        inertia = inertia_geom[jnp.asarray(st.inertia_perm[i])] if kind != "mesh" else inertia_geom
+        fr = jax.random.uniform(ks[2], (), minval=st.friction_ranges[i][0],
+                                maxval=st.friction_ranges[i][1])
+        lo, hi = st.xy_ranges[i]
+        width = (hi - lo) / n_obj
+        x = jax.random.uniform(ks[3], (), minval=lo + i * width, maxval=lo + (i + 1) * width)
+        y = jax.random.uniform(jax.random.fold_in(ks[3], 1), (), minval=lo, maxval=hi)
+        yaw = jax.random.uniform(ks[4], (), minval=st.yaw_ranges[i][0],
+                                 maxval=st.yaw_ranges[i][1])
+        z = _rest_height(kind, size, st.rest_z[i])
+        a = st.object_qpos_adr[i]
+        qpos = qpos.at[a:a + 7].set(jnp.stack(
+            [x, y, z, jnp.cos(yaw / 2), 0.0 * yaw, 0.0 * yaw, jnp.sin(yaw / 2)]))
+        sizes.append(size)
+        masses.append(mass)
+        inertias.append(inertia)
+        frictions.append(fr)
+        xys.append(jnp.stack([x, y]))
+        rb.append(_rbound(kind, size, 0.05))
+    # pusher start: best clearance among candidate angles on the ring
+    radius = jax.random.uniform(k_ring, (), minval=PUSHER_RING[0], maxval=PUSHER_RING[1])
+    phi = jax.random.uniform(k_angle, (PUSHER_CANDIDATES,), minval=-jnp.pi, maxval=jnp.pi)
+    cand = radius * jnp.stack([jnp.cos(phi), jnp.sin(phi)], axis=-1)  # [C, 2]
+    obj_xy, obj_rb = jnp.stack(xys), jnp.stack(rb)
+    clearance = jnp.min(jnp.linalg.norm(cand[:, None] - obj_xy[None], axis=-1) - obj_rb[None],
+                        axis=1)
+    start = cand[jnp.argmax(clearance)]
+    k_yaw, k_fing = jax.random.split(k_pose)
+    px, py, pz, pyaw = st.pusher_qpos_adr
+    qpos = qpos.at[px].set(start[0]).at[py].set(start[1]).at[pz].set(0.0)
+    qpos = qpos.at[pyaw].set(jax.random.uniform(k_yaw, (), minval=-jnp.pi, maxval=jnp.pi))
+    qpos = qpos.at[st.finger_qpos_adr].set(
+        jax.random.uniform(k_fing, (), minval=-FINGER_START, maxval=FINGER_START))
+    plan = controls.sample_plan(k_plan, st.control, n_frames, st.frame_dt, n_obj)
+    return TrajParams(
+        obj_size=jnp.stack(sizes).astype(jnp.float32),
+        obj_mass=jnp.stack(masses).astype(jnp.float32),
+        obj_inertia=jnp.stack(inertias).astype(jnp.float32),
+        obj_friction=jnp.stack(frictions).astype(jnp.float32),
+        qpos0=qpos.astype(jnp.float32),
+        qvel0=jnp.zeros(st.nv, jnp.float32),
+        plan=plan,
+    )
+
+
+def _invweights(st: _Static, i: int, mass: Array, inertia: Array) -> tuple[Array, Array]:
+    """(translational, rotational) inverse weights of free object i, as mj_setConst computes them.
+
+    A free body whose centre of mass is its frame origin has a block-diagonal mass matrix
+    diag(m I, R diag(I) R^T), so mean(diag M^-1) is 1/m over the translations and mean(1/I) over
+    the rotations. A mesh keeps its shape (fixed scale), so its values scale with 1/m.
+    """
+    if st.kinds[i] == "mesh":
+        t, r = st.mesh_invweight[i]
+        return t / mass, r / mass
+    return 1.0 / mass, jnp.mean(1.0 / inertia)
+
+
+def model_for(mx: mjx.Model, st: _Static, p: TrajParams) -> mjx.Model:
+    """The MJX model of one trajectory: the object fields of `mx` replaced by `p`'s values."""
+    b = np.asarray(st.object_bodies)
+    g = np.asarray(st.object_geoms)
+    rbound_nominal = mx.geom_rbound[g]
+    rbound = jnp.stack([_rbound(k, p.obj_size[i], rbound_nominal[i])
+                        for i, k in enumerate(st.kinds)])
+    iw = [_invweights(st, i, p.obj_mass[i], p.obj_inertia[i]) for i in range(len(st.kinds))]
+    body_iw = jnp.stack([jnp.stack([t, r]) for t, r in iw])
+    dof_iw = mx.dof_invweight0
+    for i, (t, r) in enumerate(iw):
+        a = st.object_dof_adr[i]
+        dof_iw = dof_iw.at[a:a + 3].set(t).at[a + 3:a + 6].set(r)
+    body_mass = mx.body_mass.at[b].set(p.obj_mass)
+    subtree = mx.body_subtreemass.at[b].set(p.obj_mass)
+    subtree = subtree.at[0].set(jnp.sum(body_mass))
+    return mx.replace(
+        body_mass=body_mass,
+        body_subtreemass=subtree,
+        body_inertia=mx.body_inertia.at[b].set(p.obj_inertia),
+        body_invweight0=mx.body_invweight0.at[b].set(body_iw),
+        dof_invweight0=dof_iw,
+        geom_size=mx.geom_size.at[g].set(p.obj_size),
+        geom_rbound=mx.geom_rbound.at[g].set(rbound),
+        geom_friction=mx.geom_friction.at[g, 0].set(p.obj_friction),
+    )
+
+
+def mj_model_for(scene: Scene, params: TrajParams, index: int | None = None) -> mujoco.MjModel:
+    """A C MjModel with one trajectory's randomization written in (mj_setConst recomputed).
+
+    For the C engine (tests, `mujoco.rollout` benchmarks). `params` is one trajectory's
+    TrajParams, or a batch with `index` selecting one.
+    """
+    p = jax.tree.map(lambda x: np.asarray(x if index is None else x[index], np.float64), params)
+    m = mujoco.MjModel.from_xml_string(scene.xml)
+    m.body_pos[:] = scene.model.body_pos
+    m.qpos0[:] = scene.model.qpos0
+    for i in range(scene.n_objects):
+        b, g = scene.object_bodies[i], scene.object_geoms[i]
+        m.body_mass[b] = p.obj_mass[i]
+        m.body_inertia[b] = p.obj_inertia[i]
+        m.geom_size[g] = p.obj_size[i]
+        m.geom_friction[g, 0] = p.obj_friction[i]
+        kind = scene.config.objects[i].kind
+        if kind != "mesh":
+            m.geom_rbound[g] = float(_rbound(kind, jnp.asarray(p.obj_size[i]), 0.0))
+    mujoco.mj_setConst(m, mujoco.MjData(m))
+    return m
+
+
+# ---------------------------------------------------------------------------- the rollout
+
+
+def _record(st: _Static, root_ids: np.ndarray, d_pre, d_fwd, u) -> dict:
+    """Frame fields from the pre-step state `d_pre` and the forward pass `d_fwd` at that state."""
+    c0 = d_fwd.subtree_com[root_ids]  # [nbody, 3] reference point of cvel / cacc
+    w = d_fwd.cvel[:, :3]
+    lin_vel = d_fwd.cvel[:, 3:] + jnp.cross(w, d_fwd.xpos - c0)
+    # finger: acceleration of its centre of mass (gravity included, as MuJoCo's cacc starts from
+    # -g at the world), a_c = a_ref + alpha x (p - c0) + w x v_p (mj_objectAcceleration)
+    f = st.finger_body
+    p = d_fwd.xipos[f]
+    alpha, a_ref = d_fwd.cacc[f, :3], d_fwd.cacc[f, 3:]
+    v_p = d_fwd.cvel[f, 3:] + jnp.cross(w[f], p - c0[f])
+    a_c = a_ref + jnp.cross(alpha, p - c0[f]) + jnp.cross(w[f], v_p)
+    force = d_fwd.sensordata[st.force_adr:st.force_adr + 3]
+    torque = d_fwd.sensordata[st.torque_adr:st.torque_adr + 3]
+    touch = d_fwd.sensordata[st.touch_adr]
+    force_world = d_fwd.site_xmat[st.finger_site] @ force
+    residual = st.finger_mass * a_c - force_world
+    con = d_fwd._impl.contact
+    gg = con.geom
+    obj = jnp.asarray(st.object_geoms)
+    is_f0 = (gg[:, 0] == st.finger_geom) & jnp.isin(gg[:, 1], obj)
+    is_f1 = (gg[:, 1] == st.finger_geom) & jnp.isin(gg[:, 0], obj)
+    active = con.dist < con.includemargin
+    contact_true = jnp.any((is_f0 | is_f1) & active)
+    if st.contact_label == "touch":
+        label = touch > st.touch_threshold
+    else:
+        label = jnp.linalg.norm(residual) > st.contact_threshold
+    return dict(
+        qpos=d_pre.qpos, qvel=d_pre.qvel, ctrl=u,
+        xpos=d_fwd.xpos, xquat=d_fwd.xquat, lin_vel=lin_vel, ang_vel=w,
+        geom_xpos=d_fwd.geom_xpos, geom_xmat=d_fwd.geom_xmat,
+        force=force, torque=torque, touch=touch, force_residual=residual,
+        contact_true=contact_true, contact=label,
+    )
+
+
+def _rollout_one(mx: mjx.Model, p: TrajParams, st: _Static, root_ids: np.ndarray,
+                 n_frames: int) -> dict:
+    """One trajectory: scan over frames, frame_skip physics steps per frame."""
+    m_i = model_for(mx, st, p)
+    d = mjx.make_data(m_i).replace(qpos=p.qpos0, qvel=p.qvel0)
+    px, py = st.pusher_qpos_adr[:2]
+    vx, vy = st.pusher_dof_adr[:2]
+    obj_xy_idx = np.array([[a, a + 1] for a in st.object_qpos_adr])
+
+    fq, fv = st.finger_qpos_adr, st.finger_dof_adr
+    rec0 = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype),
+                        jax.eval_shape(lambda d: _record(st, root_ids, d, d, d.ctrl), d))
+
+    def frame(d, t):
+        u = controls.control_at(p.plan, t, d.qpos[jnp.array([px, py])],
+                                d.qvel[jnp.array([vx, vy])], d.qpos[fq], d.qvel[fv],
+                                d.qpos[obj_xy_idx], st.push_gain, XY_REACH)
+        d = d.replace(ctrl=u)
+
+        # one mjx.step in the program (compile time): the first step's forward pass is the
+        # record of this frame, kept with a select
+        def substep(k, carry):
+            d, rec = carry
+            d1 = mjx.step(m_i, d)
+            new = _record(st, root_ids, d, d1, u)
+            rec = jax.tree.map(lambda a, b: jnp.where(k == 0, a, b), new, rec)
+            return d1, rec
+
+        return jax.lax.fori_loop(0, st.frame_skip, substep, (d, rec0))
+
+    _, rec = jax.lax.scan(frame, d, jnp.arange(n_frames))
+    qpos, qvel = rec["qpos"], rec["qvel"]
+    finite = jnp.all(jnp.isfinite(qpos)) & jnp.all(jnp.isfinite(qvel))
+    blowup = jnp.any(jnp.abs(qvel) > BLOWUP_QVEL)
+    obj_pos = jnp.stack([qpos[:, a:a + 3] for a in st.object_qpos_adr], axis=1)  # [T, n_obj, 3]
+    off = jnp.any(jnp.linalg.norm(obj_pos[..., :2], axis=-1) > st.workspace_radius) | jnp.any(
+        obj_pos[..., 2] < FALL_Z)
+    status = (jnp.where(finite, 0, STATUS_NAN) | jnp.where(blowup, STATUS_BLOWUP, 0)
+              | jnp.where(off, STATUS_OFF_TABLE, 0)).astype(jnp.int32)
+    rec["status"] = status
+    rec["geom_size"] = m_i.geom_size
+    return rec
+
+
+@functools.lru_cache(maxsize=8)
+def _programs(config, n_frames: int):
+    """(scene, static, jitted sampler, jitted rollout) for a config; shapes pick the program."""
+    scene = build_scene(config)
+    st = _static(scene)
+    root_ids = np.asarray(scene.model.body_rootid)
+    qpos_ref = jnp.asarray(scene.model.qpos0, jnp.float32)
+    size_ref = jnp.asarray(scene.model.geom_size, jnp.float32)
+    sampler = jax.jit(jax.vmap(lambda k: _sample_params(k, st, qpos_ref, size_ref, n_frames)))
+    roll = jax.jit(jax.vmap(lambda mx, p: _rollout_one(mx, p, st, root_ids, n_frames),
+                            in_axes=(None, 0)))
+    return scene, st, sampler, roll
+
+
+def rollout(config, params: TrajParams, n_frames: int) -> Trajectories:
+    """Runs given per-trajectory parameters (a batch with leading axis N) through MJX.
+
+    Lower level than `simulate`: tests and experiments craft `params` (e.g. an object dropped from
+    a height, or zero controls). Flagged trajectories are returned with their status; no warning.
+
+    Args:
+      config: the SimConfig.
+      params: TrajParams with leading axis N (e.g. from `sample_batch`).
+      n_frames: T.
+
+    Returns:
+      Trajectories [N, T].
+    """
+    scene, st, _, roll = _programs(config, n_frames)
+    mx = mjx.put_model(scene.model)
+    rec = roll(mx, params)
+    time = jnp.arange(n_frames, dtype=jnp.float32) * st.frame_dt
+    return Trajectories(time=time, **rec)
+
+
+def sample_batch(key: PRNGKey, config, n_traj: int, n_frames: int) -> TrajParams:
+    """`sample_params` for N trajectories, keys split from `key` (jitted, cached per config)."""
+    _, _, sampler, _ = _programs(config, n_frames)
+    return sampler(jax.random.split(key, n_traj))
+
+
+def simulate(key: PRNGKey, config, n_traj: int, n_frames: int, *,
+             on_failure: str = "warn") -> Trajectories:
+    """Simulates N randomized trajectories of T frames of the pusher scene with MJX.
+
+    Args:
+      key: PRNG key; the same key gives identical trajectories.
+      config: a SimConfig.
+      n_traj: N >= 1; n_frames: T >= 1.
+      on_failure: what to do when trajectories are flagged (NaN, blow-up, object off the table):
+        "warn" (default; they are returned flagged in `status`), "raise", or "ignore".
+
+    Returns:
+      Trajectories with leading axes [N, T] (see its docstring for every field).
+
+    Raises:
+      TypeError: config is not a SimConfig.
+      ValueError: bad n_traj / n_frames / on_failure, or with on_failure="raise" any flagged
+        trajectory.
+    """
+    from contactjax.config import SimConfig
+
+    if not isinstance(config, SimConfig):
+        raise TypeError(f"config: expected a SimConfig, got {type(config).__name__}")
+    for name, v in (("n_traj", n_traj), ("n_frames", n_frames)):
+        if not isinstance(v, int) or isinstance(v, bool) or v < 1:
+            raise ValueError(f"{name}={v!r} is invalid; expected an integer >= 1")
+    if on_failure not in ("warn", "raise", "ignore"):
+        raise ValueError(f"on_failure={on_failure!r} is invalid; expected 'warn', 'raise' or "
+                         "'ignore'")
+    params = sample_batch(key, config, n_traj, n_frames)
+    traj = rollout(config, params, n_frames)
+    s = traj.summary()
+    if s["ok"] < s["total"] and on_failure != "ignore":
+        msg = (f"simulate: {s['total'] - s['ok']} of {s['total']} trajectories flagged "
+               f"(nan={s['nan']}, blowup={s['blowup']}, off_table={s['off_table']}); see "
+               "Trajectories.status")
+        if on_failure == "raise":
+            raise ValueError(msg)
+        warnings.warn(msg, RuntimeWarning, stacklevel=2)
+    return traj
