@@ -390,11 +390,22 @@ def Upsample2D(factor: int = 2) -> Layer:
 
 
 def _normalize(x: Array, axes: tuple[int, ...], eps: float) -> Array:
-    # Statistics in float32 even for bfloat16 inputs; two-pass variance for accuracy.
+    """(x - mean) / sqrt(var + eps) over `axes`, statistics in float32.
+
+    One pass over x with the shifted-data formula (Chan, Golub & LeVeque 1983):
+    var = E[(x - k)^2] - E[x - k]^2 with k = the first element of each group, so the sum and
+    the sum of squares fuse into one read of x (GPU memory traffic) yet keep two-pass accuracy
+    when |mean| >> std. var does not depend on k, so k's gradient is exactly zero (stopped).
+    """
     xf = x.astype(jnp.promote_types(x.dtype, jnp.float32))
-    mean = jnp.mean(xf, axis=axes, keepdims=True)
-    var = jnp.mean(jnp.square(xf - mean), axis=axes, keepdims=True)
-    return ((xf - mean) * lax.rsqrt(var + eps)).astype(x.dtype)
+    k = xf
+    for a in axes:
+        k = lax.slice_in_dim(k, 0, 1, axis=a)
+    d = xf - lax.stop_gradient(k)
+    m1 = jnp.mean(d, axis=axes, keepdims=True)
+    m2 = jnp.mean(jnp.square(d), axis=axes, keepdims=True)
+    var = jnp.maximum(m2 - jnp.square(m1), 0.0)
+    return ((d - m1) * lax.rsqrt(var + eps)).astype(x.dtype)
 
 
 def LayerNorm(*, eps: float = 1e-5, dtype: Any = jnp.float32) -> Layer:

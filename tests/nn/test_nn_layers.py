@@ -314,3 +314,29 @@ def test_layer_errors():
         L.variance_scaling(1.0, "fan_max", "normal")
     with pytest.raises(ValueError, match="w_init"):
         L.Dense(3, w_init="he")
+
+
+def test_norm_one_pass_statistics_survive_large_offsets_and_have_exact_gradients():
+    """The shifted one-pass variance keeps two-pass accuracy at |mean| >> std, and stopping
+    the shift's gradient loses nothing (compared with a float64 two-pass reference)."""
+    x = (1e4 + RNG.normal(size=(2, 3, 3, 4))).astype(np.float32)
+    gn = L.GroupNorm(2)
+    p = {"scale": jnp.asarray(RNG.normal(size=(4,)), jnp.float32), "bias": jnp.zeros(4)}
+
+    def two_pass(x):
+        g = x.reshape(2, 3, 3, 2, 2)
+        mu = g.mean(axis=(1, 2, 4), keepdims=True)
+        var = ((g - mu) ** 2).mean(axis=(1, 2, 4), keepdims=True)
+        return ((g - mu) / jnp.sqrt(var + 1e-5)).reshape(x.shape) * p["scale"] + p["bias"]
+
+    y = gn.apply(p, jnp.asarray(x))
+    with jax.enable_x64(True):
+        xd = jnp.asarray(x, jnp.float64)
+        ref = two_pass(xd)
+    np.testing.assert_allclose(y, ref, atol=2e-4)
+    x0 = jnp.asarray(x - 1e4)
+    g_small = jax.grad(lambda x: jnp.sum(jnp.sin(gn.apply(p, x))))(x0)
+    with jax.enable_x64(True):
+        gref_small = jax.grad(lambda x: jnp.sum(jnp.sin(two_pass(x))))(
+            jnp.asarray(x0, jnp.float64))
+    np.testing.assert_allclose(g_small, gref_small, rtol=1e-4, atol=1e-5)

@@ -1,0 +1,206 @@
+"""One training step of the 64x64 RGB-D conv autoencoder: contactjax.nn vs flax + optax.
+
+The network is the size the model stage uses: input K=3 stacked frames x 4 channels (RGB-D)
+= 12 channels at 64x64; encoder convs 32-64-128 (3x3, stride 2) each followed by GroupNorm(8)
+(or nothing, `norm=none`) and ReLU; a Dense bottleneck to 2 x 16 latents (x_m, x_e); a shared
+decoder applied to each latent: Dense to 8x8x128, ReLU, transposed convs 64-32 (4x4, stride 2,
+norm, ReLU) and a last transposed conv to 3 channels (mask logit + 2 flow) at 64x64.
+Loss: mean squared error to a fixed random target. One step = forward + backward + optimizer
+update, jitted, with params and optimizer state donated.
+
+Optimizers: ours is `adamw` with global-norm clipping, warm-up + cosine schedule, the default
+decay mask and the non-finite guard; the comparison is `optax.chain(clip_by_global_norm,
+adamw(warmup_cosine_decay_schedule, mask=ndim>=2))`, which has no non-finite guard (ours does
+strictly more work). flax and optax are comparison-only imports; without them only our rows
+are printed.
+
+    python benchmarks/bench_nn.py [--size small|full] [--out FILE] [--norm group|none|both]
+"""
+
+from __future__ import annotations
+
+import sys
+import warnings
+from pathlib import Path
+from typing import Any
+
+if __package__ in (None, ""):  # run as a script: make the repository root importable
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import jax
+import jax.numpy as jnp
+
+from benchmarks import _common as C
+
+H = W = 64
+K, C_FRAME = 3, 4
+LATENT = 16
+ENC = (32, 64, 128)
+DEC = (64, 32)
+OUT_CH = 3
+LR, WD, CLIP, WARMUP, TOTAL = 1e-3, 1e-4, 1.0, 100, 10_000
+SIZES = {"small": {"batch": 8, "repeats": 5, "min_time": 1.0},
+         "full": {"batch": 256, "repeats": 50, "min_time": 3.0}}
+
+
+def _loss(pred: jax.Array, target: jax.Array) -> jax.Array:
+    return jnp.mean(jnp.square(pred - target))
+
+
+# ---------------------------------------------------------------------------- contactjax.nn
+
+
+def ours(norm: bool, batch: int) -> tuple[Any, Any, Any]:
+    """(step, params, opt_state) for our layers and optimizer."""
+    from contactjax.nn import layers as L
+    from contactjax.nn import optim as O
+
+    def block(conv: L.Layer) -> list[L.Layer]:
+        return [conv, *([L.GroupNorm(8)] if norm else []), L.Relu]
+
+    enc = L.serial(*[layer for c in ENC for layer in block(L.Conv2D(c, 3, stride=2))],
+                   L.Flatten(), L.Dense(2 * LATENT))
+    dec = L.serial(L.Dense(8 * 8 * ENC[-1]), L.Relu, L.Reshape((8, 8, ENC[-1])),
+                   *[layer for c in DEC for layer in block(L.ConvTranspose2D(c, 4, stride=2))],
+                   L.ConvTranspose2D(OUT_CH, 4, stride=2))
+    k1, k2 = jax.random.split(jax.random.key(0))
+    (_, z), p_enc = enc.init(k1, (batch, H, W, K * C_FRAME))
+    assert z == 2 * LATENT
+    (_, h, w, c), p_dec = dec.init(k2, (2 * batch, LATENT))
+    assert (h, w, c) == (H, W, OUT_CH)
+    params = {"encoder": p_enc, "decoder": p_dec}
+
+    def loss_fn(p, x, target):
+        z = enc.apply(p["encoder"], x).reshape(-1, LATENT)  # [2B, 16]: x_m and x_e
+        pred = dec.apply(p["decoder"], z).reshape(target.shape)
+        return _loss(pred, target)
+
+    opt = O.adamw(LR, weight_decay=WD, clip_norm=CLIP,
+                  schedule=O.warmup_cosine(WARMUP, TOTAL))
+
+    def step(p, s, x, target):
+        loss, g = jax.value_and_grad(loss_fn)(p, x, target)
+        p, s, _ = opt.update(g, s, p)
+        return p, s, loss
+
+    return step, params, opt.init(params)
+
+
+# ---------------------------------------------------------------------------- flax + optax
+
+
+def flax_optax(norm: bool, batch: int) -> tuple[Any, Any, Any]:
+    """The same network in flax.linen with optax (comparison only)."""
+    import flax.linen as nn
+    import optax
+
+    class Encoder(nn.Module):
+        @nn.compact
+        def __call__(self, x):
+            for c in ENC:
+                x = nn.Conv(c, (3, 3), strides=(2, 2), padding="SAME")(x)
+                if norm:
+                    x = nn.GroupNorm(num_groups=8, epsilon=1e-5)(x)
+                x = nn.relu(x)
+            return nn.Dense(2 * LATENT)(x.reshape(x.shape[0], -1))
+
+    class Decoder(nn.Module):
+        @nn.compact
+        def __call__(self, z):
+            h = nn.relu(nn.Dense(8 * 8 * ENC[-1])(z)).reshape(-1, 8, 8, ENC[-1])
+            for c in DEC:
+                h = nn.ConvTranspose(c, (4, 4), strides=(2, 2), padding="SAME")(h)
+                if norm:
+                    h = nn.GroupNorm(num_groups=8, epsilon=1e-5)(h)
+                h = nn.relu(h)
+            return nn.ConvTranspose(OUT_CH, (4, 4), strides=(2, 2), padding="SAME")(h)
+
+    enc, dec = Encoder(), Decoder()
+    k1, k2 = jax.random.split(jax.random.key(0))
+    params = {"encoder": enc.init(k1, jnp.zeros((batch, H, W, K * C_FRAME)))["params"],
+              "decoder": dec.init(k2, jnp.zeros((2 * batch, LATENT)))["params"]}
+
+    def loss_fn(p, x, target):
+        z = enc.apply({"params": p["encoder"]}, x).reshape(-1, LATENT)
+        pred = dec.apply({"params": p["decoder"]}, z).reshape(target.shape)
+        return _loss(pred, target)
+
+    schedule = optax.warmup_cosine_decay_schedule(0.0, LR, WARMUP, TOTAL, 0.0)
+    tx = optax.chain(optax.clip_by_global_norm(CLIP),
+                     optax.adamw(schedule, weight_decay=WD,
+                                 mask=lambda p: jax.tree_util.tree_map(lambda x: x.ndim >= 2, p)))
+
+    def step(p, s, x, target):
+        loss, g = jax.value_and_grad(loss_fn)(p, x, target)
+        updates, s = tx.update(g, s, p)
+        return optax.apply_updates(p, updates), s, loss
+
+    return step, params, tx.init(params)
+
+
+# ---------------------------------------------------------------------------- timing
+
+
+def measure(impl: str, build, norm: bool, batch: int, size: dict) -> dict[str, Any]:
+    from contactjax.nn.layers import param_count
+
+    step, params, state = build(norm, batch)
+    kx, kt = jax.random.split(jax.random.key(1))
+    x = jax.random.uniform(kx, (batch, H, W, K * C_FRAME))
+    target = jax.random.normal(kt, (batch, 2, H, W, OUT_CH))
+    n_params = param_count(params)
+    jitted = jax.jit(step, donate_argnums=(0, 1))
+    compiled, compile_s = C.compile_time(jitted, params, state, x, target)
+    carry = {"p": params, "s": state, "loss": None}
+
+    def run() -> None:
+        carry["p"], carry["s"], carry["loss"] = compiled(carry["p"], carry["s"], x, target)
+        C.block((carry["p"], carry["s"], carry["loss"]))
+
+    t = C.time_fn(run, repeats=size["repeats"], warmup=3, min_time=size["min_time"])
+    return {"impl": impl, "norm": "group" if norm else "none", "batch": batch,
+            "params": n_params, "compile_s": compile_s, "step_ms": 1e3 * t["median_s"],
+            "min_ms": 1e3 * t["min_s"], "n": t["n"],
+            "samples_per_s": batch / t["median_s"], "final_loss": float(carry["loss"])}
+
+
+def main(argv: list[str] | None = None) -> dict[str, Any]:
+    p = C.parser(__doc__.splitlines()[0])
+    p.add_argument("--norm", choices=("group", "none", "both"), default="both")
+    p.add_argument("--batch", type=int, default=None, help="override the size's batch")
+    args = p.parse_args(argv)
+    size = dict(SIZES[C.resolve_size(args.size)])
+    batch = args.batch or size["batch"]
+    norms = {"group": [True], "none": [False], "both": [True, False]}[args.norm]
+    notes = [f"input [{batch}, {H}, {W}, {K * C_FRAME}] float32, latents 2x{LATENT}, decoder "
+             f"output [{2 * batch}, {H}, {W}, {OUT_CH}]; step = fwd + bwd + optimizer, jitted, "
+             "donated; ratio = ours / flax+optax step time (< 1: ours faster)"]
+    try:
+        import flax
+        import optax
+
+        have_flax = True
+        notes.append(f"flax {flax.__version__}, optax {optax.__version__}")
+    except ImportError:
+        have_flax = False
+        notes.append("flax/optax not installed: comparison rows skipped")
+    rows = []
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message=".*donated buffers.*")
+        for norm in norms:
+            ours_row = measure("contactjax", ours, norm, batch, size)
+            rows.append(ours_row)
+            if have_flax:
+                ref = measure("flax+optax", flax_optax, norm, batch, size)
+                if ref["params"] != ours_row["params"]:
+                    notes.append(f"param counts differ: ours {ours_row['params']}, "
+                                 f"flax {ref['params']}")
+                ours_row["ratio"] = ours_row["step_ms"] / ref["step_ms"]
+                rows.append(ref)
+    cols = ["impl", "norm", "batch", "params", "compile_s", "step_ms", "min_ms", "n",
+            "samples_per_s", "ratio", "final_loss"]
+    return C.report("nn: autoencoder train step", rows, args.out, notes=notes, columns=cols)
+
+
+if __name__ == "__main__":
+    main()
