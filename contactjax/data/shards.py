@@ -24,7 +24,7 @@ from typing import Any
 import numpy as np
 
 from contactjax.config import Config, DataConfig, to_dict
-from contactjax.data.windows import Batch, Pool, all_windows, frame_offsets, start_range
+from contactjax.data.windows import RGB_SCALE, Batch, Pool, all_windows, frame_offsets, start_range
 
 FORMAT = "contactjax-shards"
 FORMAT_VERSION = 1
@@ -146,8 +146,15 @@ def encode_shard(record: Mapping[str, np.ndarray]) -> bytes:
         raise ValueError(f"record: missing fields {sorted(missing)}, unknown fields "
                          f"{sorted(unknown)}; expected {sorted(RECORD_DTYPES)}")
     buf = io.BytesIO()
-    np.savez(buf, **{k: np.asarray(record[k]).astype(RECORD_DTYPES[k], copy=False)
-                     for k in RECORD_DTYPES})
+    # Like np.savez, but with a fixed timestamp so that equal data give equal bytes (and
+    # checksums) whenever the shard is written.
+    with zipfile.ZipFile(buf, "w", zipfile.ZIP_STORED, allowZip64=True) as z:
+        for k in sorted(RECORD_DTYPES):
+            arr = np.ascontiguousarray(np.asarray(record[k]).astype(RECORD_DTYPES[k],
+                                                                     copy=False))
+            info = zipfile.ZipInfo(f"{k}.npy", date_time=(1980, 1, 1, 0, 0, 0))
+            with z.open(info, "w", force_zip64=True) as f:
+                np.lib.format.write_array(f, arr, allow_pickle=False)
     return buf.getvalue()
 
 
@@ -236,7 +243,7 @@ def windows_from_record(rec: Mapping[str, np.ndarray], traj: np.ndarray, t0: np.
         chans = []
         for ch in channels:
             if ch == "rgb":
-                chans.append(rec["rgb"][n, f].astype(np.float32) / np.float32(255.0))
+                chans.append(rec["rgb"][n, f].astype(np.float32) * RGB_SCALE)
             else:
                 chans.append(rec["depth"][n, f].astype(np.float32)[..., None])
         out["frames"].append(np.concatenate(chans, axis=-1))

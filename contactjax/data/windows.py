@@ -23,6 +23,10 @@ import numpy as np
 from contactjax._types import Array, ArrayLike, PRNGKey
 from contactjax.config import Config, DataConfig
 
+# uint8 -> [0, 1] by one float32 multiply (what XLA turns x / 255 into), so that the numpy reader
+# gives the same bits; 255 * RGB_SCALE == 1 exactly in float32.
+RGB_SCALE = np.float32(1.0 / 255.0)
+
 
 class Batch(NamedTuple):
     """B training windows (CONTRACTS.md); a pytree.
@@ -195,7 +199,7 @@ def gather_windows(pool: Pool, traj: ArrayLike, t0: ArrayLike,
     chans = []
     for ch in pool.channels:
         if ch == "rgb":
-            chans.append(pool.rgb[n, f_idx].astype(jnp.float32) / 255.0)
+            chans.append(pool.rgb[n, f_idx].astype(jnp.float32) * RGB_SCALE)
         else:
             chans.append(pool.depth[n, f_idx].astype(jnp.float32)[..., None])
     # Flow is stored per frame interval; a window interval is S frames.
