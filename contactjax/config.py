@@ -236,7 +236,9 @@ class RenderConfig:
     light_dir: tuple[float, float, float] = (0.3, -0.4, 1.0)
     ambient: float = 0.3
     sphere_subdivisions: int = 2
-    capsule_segments: int = 16
+    # 8 segments: 64 faces per capsule, silhouette within 8% of the radius (< 0.1 px at 64x64);
+    # the rasterizer's cost is linear in the face count.
+    capsule_segments: int = 8
     table_half_extent: float = 0.6
     table_checker: float = 0.05  # checkerboard square (m) so motion is visible in RGB
     znear: float = 0.01  # depth range (m) of the rasterizer; nearer/farther surfaces are clipped

@@ -178,10 +178,9 @@ def _check_state(scene: RenderScene, state: FrameState, lead: tuple[int, ...]) -
         if shape != lead + tail:
             expect = "[" + ", ".join(str(d) if d >= 0 else "n_bodies" for d in lead + tail) + "]"
             raise ValueError(f"{name}: expected shape {expect}, got {shape}")
-    body_max = int(np.max(np.asarray(scene.table.geom_body)))
-    if nb <= body_max:
+    if nb <= scene.table.max_body:
         raise ValueError(f"xpos: has {nb} bodies, the scene's geoms use body ids up to "
-                         f"{body_max}")
+                         f"{scene.table.max_body}")
 
 
 def render_frame(scene: RenderScene, state: FrameState, contact: Any = False) -> Frames:
@@ -198,8 +197,7 @@ def render_frame(scene: RenderScene, state: FrameState, contact: Any = False) ->
     Raises:
       ValueError: on a shape that does not match the scene.
     """
-    if not isinstance(state.geom_xpos, jax.core.Tracer):
-        _check_state(scene, state, ())
+    _check_state(scene, state, ())  # shapes are static: this works on tracers too
     return _frame(scene, state, contact)
 
 

@@ -54,6 +54,7 @@ class MeshTable:
       geom_body: [G] int32 body id of each geom.
     Static:
       n_faces_real: number of real (unpadded) faces.
+      max_body: the largest body id of any geom (states need more bodies than this).
     """
 
     basis: Array
@@ -67,6 +68,7 @@ class MeshTable:
     geom_role: Array
     geom_body: Array
     n_faces_real: int = dataclasses.field(metadata=dict(static=True))
+    max_body: int = dataclasses.field(default=0, metadata=dict(static=True))
 
     @property
     def n_faces(self) -> int:
@@ -193,6 +195,7 @@ def build_mesh_table(info: GeomInfo, cfg: RenderConfig, pad_to: int = 64) -> Mes
         geom_role=jnp.asarray(info.role, jnp.int32),
         geom_body=jnp.asarray(info.body, jnp.int32),
         n_faces_real=int(n_real),
+        max_body=int(np.max(info.body)),
     )
 
 

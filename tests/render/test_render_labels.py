@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import copy
 import types
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -251,3 +252,24 @@ def test_bad_input_raises(scene_model):
             geom_xpos=jnp.zeros((3, 3))))
     with pytest.raises(ValueError, match=r"unknown channel 'normals'"):
         image_channels(render_trajectories(scene, traj), ("rgb", "normals"))
+
+
+class _Traj(NamedTuple):
+    geom_xpos: jax.Array
+    geom_xmat: jax.Array
+    geom_size: jax.Array
+    xpos: jax.Array
+    lin_vel: jax.Array
+    ang_vel: jax.Array
+    contact: jax.Array
+
+
+def test_render_trajectories_is_traceable_with_the_scene_as_argument(scene_model):
+    """Inside an outer jit (as the data stage calls it), with a traced RenderScene."""
+    model, data, info = scene_model
+    scene = make_render_scene(model, info, "cam", CFG)
+    traj = _Traj(**vars(_trajectories(model, data, 1, 2, 4)))
+    out = jax.jit(render_trajectories)(scene, traj)
+    ref = render_trajectories(scene, traj)
+    np.testing.assert_array_equal(np.asarray(out.geom), np.asarray(ref.geom))
+    np.testing.assert_allclose(np.asarray(out.depth_m), np.asarray(ref.depth_m), atol=2e-4)

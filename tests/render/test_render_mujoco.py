@@ -25,8 +25,10 @@ CFG = RenderConfig(width=W, height=H, sphere_subdivisions=3, capsule_segments=32
 def _mujoco_render(model, data, camera):
     """(geom ids [H, W] with -1 for non-geoms, depth [H, W]) from mujoco.Renderer."""
     r = mujoco.Renderer(model, H, W)
+    opt = mujoco.MjvOption()
+    opt.sitegroup[:] = 0  # sites (e.g. the touch-sensor volume) are not geoms: hide them
     try:
-        r.update_scene(data, camera)
+        r.update_scene(data, camera, scene_option=opt)
         r.enable_segmentation_rendering()
         seg = r.render().copy()
         r.disable_segmentation_rendering()
@@ -122,3 +124,30 @@ def test_per_trajectory_sizes_match_mujoco_with_resized_geoms(scene_model, jit_f
         a, b = ids == g, geom == g
         if a.sum() >= 20:
             assert _iou(a, b) >= 0.97, (g, _iou(a, b))
+
+
+def test_pusher_scene_from_build_scene_matches_mujoco(jit_frame):
+    """The real scene of sim.scene.build_scene: per-class masks and depth vs MuJoCo."""
+    from contactjax.config import SimConfig
+    from contactjax.sim.scene import build_scene
+
+    scene = build_scene(SimConfig())
+    model = copy.deepcopy(scene.model)
+    model.vis.quality.offsamples = 0  # no multisampling: MuJoCo then samples pixel centres
+    data = mujoco.MjData(model)
+    mujoco.mj_forward(model, data)
+    rscene = make_render_scene(model, scene.geoms, scene.camera_name, CFG)
+    ours = jit_frame(rscene, frame_state_from_mjdata(model, data))
+    ids, depth = _mujoco_render(model, data, scene.camera_name)
+    role = np.where(ids >= 0, scene.geoms.role[np.maximum(ids, 0)], -1)
+    for cls, mask in ((Role.MANIPULATOR, ours.mask_m), (Role.OBJECT, ours.mask_e)):
+        assert (role == cls).sum() > 30
+        assert _iou(role == cls, np.asarray(mask)) >= 0.98
+    geom = np.asarray(ours.geom)
+    same = (ids == geom) & (ids >= 0)
+    assert same.mean() > 0.5
+    interior = np.zeros_like(same)
+    for g in range(model.ngeom):
+        interior |= ndimage.binary_erosion((ids == g) & (geom == g))
+    err = np.abs(np.asarray(ours.depth_m) - depth)[same & interior]
+    assert err.max() <= 2e-3, err.max()
