@@ -443,7 +443,8 @@ def _record(st: _Static, root_ids: np.ndarray, d_pre, d_fwd, u) -> dict:
     # -g at the world), a_c = a_ref + alpha x (p - c0) + w x v_p (mj_objectAcceleration)
     f = st.finger_body
     p = d_fwd.xipos[f]
-    alpha, a_ref = d_fwd.cacc[f, :3], d_fwd.cacc[f, 3:]
+    cacc = d_fwd._impl.cacc
+    alpha, a_ref = cacc[f, :3], cacc[f, 3:]
     v_p = d_fwd.cvel[f, 3:] + jnp.cross(w[f], p - c0[f])
     a_c = a_ref + jnp.cross(alpha, p - c0[f]) + jnp.cross(w[f], v_p)
     force = d_fwd.sensordata[st.force_adr:st.force_adr + 3]
@@ -587,6 +588,12 @@ def simulate(key: PRNGKey, config, n_traj: int, n_frames: int, *,
                          "'ignore'")
     params = sample_batch(key, config, n_traj, n_frames)
     traj = rollout(config, params, n_frames)
+    check_status(traj, on_failure)
+    return traj
+
+
+def check_status(traj: Trajectories, on_failure: str = "warn") -> None:
+    """Warns (on_failure="warn") or raises ValueError ("raise") if any trajectory is flagged."""
     s = traj.summary()
     if s["ok"] < s["total"] and on_failure != "ignore":
         msg = (f"simulate: {s['total'] - s['ok']} of {s['total']} trajectories flagged "
@@ -594,5 +601,4 @@ def simulate(key: PRNGKey, config, n_traj: int, n_frames: int, *,
                "Trajectories.status")
         if on_failure == "raise":
             raise ValueError(msg)
-        warnings.warn(msg, RuntimeWarning, stacklevel=2)
-    return traj
+        warnings.warn(msg, RuntimeWarning, stacklevel=3)
