@@ -89,19 +89,24 @@ def triangle_forms(cam: Camera, tri_cam: Array, face_mask: Array) -> Array:
     return jnp.where(ok[:, None, None], forms, never)
 
 
+def _keys(forms: Array, u: Array, v: Array, s_lo: float, s_hi: float) -> Array:
+    """S where the pixel ray (u, v) hits the face inside [znear, zfar], else 0; broadcasts."""
+    al = forms[..., 0, 0] * u + forms[..., 0, 1] * v + forms[..., 0, 2]
+    be = forms[..., 1, 0] * u + forms[..., 1, 1] * v + forms[..., 1, 2]
+    ga = forms[..., 2, 0] * u + forms[..., 2, 1] * v + forms[..., 2, 2]
+    s = al + be + ga
+    inside = (al >= 0) & (be >= 0) & (ga >= 0) & (s >= s_lo) & (s <= s_hi)
+    return jnp.where(inside, s, 0.0)
+
+
 def _best_in_block(forms: Array, u: Array, v: Array, s_lo: float, s_hi: float
                    ) -> tuple[Array, Array]:
     """(max S, argmax) over the faces of `forms` [Fb, 3, 3] for pixels u, v [P]."""
-    uu = u[:, None]
-    vv = v[:, None]
-    al = forms[None, :, 0, 0] * uu + forms[None, :, 0, 1] * vv + forms[None, :, 0, 2]
-    be = forms[None, :, 1, 0] * uu + forms[None, :, 1, 1] * vv + forms[None, :, 1, 2]
-    ga = forms[None, :, 2, 0] * uu + forms[None, :, 2, 1] * vv + forms[None, :, 2, 2]
-    s = al + be + ga
-    inside = (al >= 0) & (be >= 0) & (ga >= 0) & (s >= s_lo) & (s <= s_hi)
-    key = jnp.where(inside, s, 0.0)
-    idx = jnp.argmax(key, axis=1)
-    return jnp.take_along_axis(key, idx[:, None], axis=1)[:, 0], idx.astype(jnp.int32)
+    # Only the argmax leaves the fused [P, Fb] reduction; reading the key at the argmax back
+    # out of the [P, Fb] block would make XLA materialize it, so S is recomputed for the winner.
+    idx = jnp.argmax(_keys(forms[None], u[:, None], v[:, None], s_lo, s_hi), axis=1)
+    best = _keys(forms[idx], u, v, s_lo, s_hi)
+    return best, idx.astype(jnp.int32)
 
 
 def nearest_faces(forms: Array, u: Array, v: Array, znear: float, zfar: float,
