@@ -355,7 +355,8 @@ def fit_sindyc(x: Any, u: Any, *, stride: int = 1, dt: float = 1.0, degree: int 
 
     Args:
       x, u, stride, dt: as in `fit_dmdc`.
-      degree, threshold, ridge: the library degree and STLSQ settings (standardised units).
+      degree, threshold, ridge: the library degree and STLSQ settings; the threshold applies to
+        coefficients of the standardised library fitted to targets divided by their std.
       time: "continuous" or "discrete". substeps: RK4 steps per frame interval in the rollout.
       max_samples, seed: a deterministic subsample of the samples.
 
@@ -387,8 +388,12 @@ def fit_sindyc(x: Any, u: Any, *, stride: int = 1, dt: float = 1.0, degree: int 
     if xs.shape[0] > max_samples:
         sel = np.sort(np.random.default_rng(seed).choice(xs.shape[0], max_samples, replace=False))
         xs, us, ys = xs[sel], us[sel], ys[sel]
-    params = fit_sindyc_from_derivatives(xs, us, ys, degree=degree, threshold=threshold,
+    # targets per dimension in units of their standard deviation, so that `threshold` means the
+    # same for every latent dimension and every encoder scale
+    sd_y = np.where(ys.std(axis=0) > 1e-12, ys.std(axis=0), 1.0)
+    params = fit_sindyc_from_derivatives(xs, us, ys / sd_y, degree=degree, threshold=threshold,
                                          ridge=ridge)
+    params["xi"] = params["xi"] * sd_y
     return LatentBaseline(params=_f32(params), kind="sindyc", dim=d, stride=stride, dt=float(dt),
                           degree=degree, time=time, substeps=substeps)
 
