@@ -289,19 +289,35 @@ def stlsq(theta: NPArray, dxdt: NPArray, threshold: float, ridge: float = 0.0,
       dxdt: [N, D] targets.
       threshold: coefficients with |xi| < threshold are set to zero, then the rest are refitted,
         until the support stops changing.
-      ridge: relative Tikhonov regularisation of each least-squares solve.
+      ridge: relative Tikhonov regularisation of each least-squares solve (0: plain least
+        squares by `lstsq`; > 0: normal equations on the support's block of the Gram matrix,
+        which is computed once, so that many outputs and iterations stay cheap).
 
     Returns:
       xi: [F, D] sparse coefficients, dxdt ~= theta @ xi.
     """
-    xi = _ridge_lstsq(theta, dxdt, ridge)
+    if ridge > 0:
+        g = theta.T @ theta
+        rhs = theta.T @ dxdt
+        lam = ridge * np.trace(g) / g.shape[0]
+
+        def solve(keep, j):
+            sub = g[np.ix_(keep, keep)]
+            return np.linalg.solve(sub + lam * np.eye(sub.shape[0]), rhs[keep, j])
+
+        xi = np.linalg.solve(g + lam * np.eye(g.shape[0]), rhs)
+    else:
+        def solve(keep, j):
+            return np.linalg.lstsq(theta[:, keep], dxdt[:, j], rcond=None)[0]
+
+        xi = np.linalg.lstsq(theta, dxdt, rcond=None)[0]
     for _ in range(max_iter):
         small = np.abs(xi) < threshold
         xi_new = np.zeros_like(xi)
         for j in range(dxdt.shape[1]):
-            keep = ~small[:, j]
-            if keep.any():
-                xi_new[keep, j] = _ridge_lstsq(theta[:, keep], dxdt[:, j], ridge)
+            keep = np.flatnonzero(~small[:, j])
+            if keep.size:
+                xi_new[keep, j] = solve(keep, j)
         if np.array_equal(np.abs(xi_new) > 0, np.abs(xi) > 0) and np.allclose(xi_new, xi):
             return xi_new
         xi = xi_new
