@@ -1,1 +1,28 @@
-"""contactjax.ode"""
+"""contactjax.ode: adaptive Dormand–Prince 5(4) and RK4 with three gradient modes.
+
+See contactjax/ode/README.md for the measured accuracy, speed and memory of each mode.
+"""
+
+from contactjax.ode.controller import PIController
+from contactjax.ode.integrate import (
+    INVALID_TS,
+    MAX_STEPS_REACHED,
+    NONFINITE,
+    STATUS_MESSAGES,
+    STEP_SIZE_UNDERFLOW,
+    SUCCESS,
+    ODESolveError,
+    Solution,
+    Stats,
+    config_kwargs,
+    odeint,
+    odeint_controls,
+    solve,
+    solve_controls,
+)
+
+__all__ = [
+    "INVALID_TS", "MAX_STEPS_REACHED", "NONFINITE", "STATUS_MESSAGES", "STEP_SIZE_UNDERFLOW",
+    "SUCCESS", "ODESolveError", "PIController", "Solution", "Stats", "config_kwargs", "odeint",
+    "odeint_controls", "solve", "solve_controls",
+]

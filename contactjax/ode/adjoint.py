@@ -1,0 +1,172 @@
+"""Gradients of the adaptive solve: three modes behind one `adjoint=` parameter.
+
+- "checkpoint": the adaptive checkpoint adjoint (ACA; Zhuang et al. 2020, "Adaptive Checkpoint
+  Adjoint Method for Gradient Estimation in Neural ODE", ICML). The forward `while_loop` stores
+  the state at the start of every accepted step (at most max_steps of them); the backward
+  `while_loop` walks those steps in reverse, recomputes each one and pulls the cotangent through it
+  with `jax.vjp`. The gradient is the exact gradient of the discrete solution with the accepted
+  step sizes held constant (the controller's decisions are not differentiated). Memory:
+  max_steps x state.
+- "backsolve": the continuous adjoint (Pontryagin; Chen et al. 2018, "Neural Ordinary
+  Differential Equations", NeurIPS). The backward pass integrates the augmented system
+  [y, a, dL/dargs] from ts[-1] to ts[0] with the same adaptive solver, landing on every save time
+  to add that output's cotangent and to reset y to the stored forward value (the outputs are kept
+  anyway). Memory independent of the number of steps. Its gradients are APPROXIMATE: they are the
+  solution of the adjoint ODE to the solver's tolerance, not the gradient of the computed forward
+  solution, and y is re-integrated backwards, which can drift on unstable dynamics.
+- "direct": plain reverse-mode through the solver's loop, run as a bounded `lax.scan` of max_steps
+  iterations (finished iterations skipped with `lax.cond`). Same gradient as "checkpoint" (up to
+  rounding); memory and time grow with max_steps, not with the steps taken.
+
+Everything differentiated must be passed in `args`: inexact leaves of args get gradients; integer
+and boolean leaves are passed through. ts gets a zero cotangent.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+from jax import lax
+
+from contactjax._types import PyTree
+from contactjax.ode._loop import SUCCESS, VF, Options, Solution, integrate
+from contactjax.ode.dopri5 import DOPRI5, dense_weights
+from contactjax.ode.runge_kutta import rk_stages
+
+
+def _is_diff(x: Any) -> bool:
+    return jnp.issubdtype(jnp.result_type(x), jnp.inexact)
+
+
+def partition(tree: PyTree) -> tuple[list, list, Any]:
+    """(differentiable leaves or None, other leaves or None, treedef)."""
+    leaves, treedef = jax.tree.flatten(tree)
+    diff = [x if _is_diff(x) else None for x in leaves]
+    other = [None if _is_diff(x) else x for x in leaves]
+    return diff, other, treedef
+
+
+def combine_parts(diff: list, other: list, treedef: Any) -> PyTree:
+    """Inverse of partition."""
+    return jax.tree.unflatten(treedef, [d if o is None else o for d, o in zip(diff, other,
+                                                                              strict=True)])
+
+
+def solve_direct(vf: VF, y0: PyTree, ts: jax.Array, args: Any, opts: Options) -> Solution:
+    """Reverse-mode-differentiable solve: the loop is a bounded scan."""
+    sol, _, _ = integrate(vf, y0, ts, args, opts, loop="scan")
+    return sol
+
+
+def solve_checkpoint(vf: VF, y0: PyTree, ts: jax.Array, args: Any, opts: Options) -> Solution:
+    """Forward while_loop; backward through stored accepted steps (ACA)."""
+    diff, other, treedef = partition(args)
+    tab = DOPRI5
+
+    def vf_parts(y, t, seg, d):
+        return vf(y, t, seg, combine_parts(d, other, treedef))
+
+    @jax.custom_vjp
+    def run(y0, ts, d):
+        sol, _, _ = integrate(vf_parts, y0, ts, d, opts)
+        return sol
+
+    def fwd(y0, ts, d):
+        sol, _, rec = integrate(vf_parts, y0, ts, d, opts, record=True)
+        return sol, (rec, ts, d, sol.status)
+
+    def bwd(res, cot):
+        rec, ts, d, status = res
+        ybar = cot.ys
+        b = tab.b
+
+        def body(c):
+            k, a, g = c
+            t_k, h_k, seg_k = rec.t[k], rec.h[k], rec.seg[k]
+            y_k = jax.tree.map(lambda buf: buf[k], rec.y)
+            m = (rec.save_step == k).astype(rec.h.dtype)  # [N]
+            w = dense_weights(rec.save_theta) * m[:, None]  # [N, 7]
+            big_a = jax.tree.map(lambda yb: jnp.tensordot(m.astype(yb.dtype), yb, 1), ybar)
+            big_c = jax.tree.map(lambda yb: jnp.tensordot(w.T.astype(yb.dtype), yb, 1), ybar)
+
+            def stages(y, dd):
+                fn = lambda yy, tt: vf_parts(yy, tt, seg_k, dd)  # noqa: E731
+                ks = rk_stages(fn, t_k, y, fn(y, t_k), h_k, tab)
+                return ks
+
+            _, vjp = jax.vjp(stages, y_k, d)
+            cot_ks = [jax.tree.map(lambda a_, c_, j=j: (h_k * (b[j] * a_ + c_[j])).astype(a_.dtype),
+                                   a, big_c) for j in range(len(tab.c))]
+            dy, dd = vjp(cot_ks)
+            a = jax.tree.map(lambda a_, x, z: a_ + x + z, a, big_a, dy)
+            g = jax.tree.map(lambda g_, z: g_ + z, g, dd)
+            return k - 1, a, g
+
+        a0 = jax.tree.map(jnp.zeros_like, y0_like(ybar))
+        g0 = jax.tree.map(jnp.zeros_like, d)
+        _, a, g = lax.while_loop(lambda c: c[0] >= 0, body, (rec.n_accepted - 1, a0, g0))
+        a = jax.tree.map(lambda a_, yb: a_ + yb[0], a, ybar)
+        return a, jnp.zeros_like(ts), g
+
+    run.defvjp(fwd, bwd)
+    return run(y0, ts, diff)
+
+
+def y0_like(ys: PyTree) -> PyTree:
+    """The [N, ...] -> [...] slice 0 of every leaf."""
+    return jax.tree.map(lambda x: x[0], ys)
+
+
+def solve_backsolve(vf: VF, y0: PyTree, ts: jax.Array, args: Any, opts: Options) -> Solution:
+    """Forward while_loop; backward: the continuous adjoint integrated from ts[-1] to ts[0]."""
+    diff, other, treedef = partition(args)
+    n = ts.shape[0]
+    back_opts = opts._replace(land=True, reset=True)
+
+    def vf_parts(y, t, seg, d):
+        return vf(y, t, seg, combine_parts(d, other, treedef))
+
+    @jax.custom_vjp
+    def run(y0, ts, d):
+        sol, _, _ = integrate(vf_parts, y0, ts, d, opts)
+        return sol
+
+    def fwd(y0, ts, d):
+        sol, _, _ = integrate(vf_parts, y0, ts, d, opts)
+        return sol, (sol.ys, ts, d, sol.status)
+
+    def bwd(res, cot):
+        ys, ts, d, status = res
+        ybar = cot.ys
+        ts_rev = ts[::-1]
+
+        def aug(state, t, seg, dd):
+            y, a, _ = state
+            # Backwards, `seg` counts landings from ts[-1]: forward interval n - 2 - seg.
+            fy, vjp = jax.vjp(lambda y_, p: vf_parts(y_, t, n - 2 - seg, p), y, dd)
+            ay, ap = vjp(a)
+            neg = lambda z: jax.tree.map(jnp.negative, z)  # noqa: E731
+            return fy, neg(ay), neg(ap)
+
+        def jump(state, j):
+            i = n - 1 - j
+            _, a, g = state
+            y_i = jax.tree.map(lambda buf: buf[i], ys)
+            a = jax.tree.map(lambda a_, yb: a_ + yb[i], a, ybar)
+            return y_i, a, g
+
+        state0 = (jax.tree.map(lambda x: x[-1], ys), jax.tree.map(lambda x: x[-1], ybar),
+                  jax.tree.map(jnp.zeros_like, d))
+        bsol, final, _ = integrate(aug, state0, ts_rev, d, back_opts, save=False, jump=jump)
+        _, a, g = final
+        ok = (bsol.status == SUCCESS) & (status == SUCCESS)
+        # A failed backward solve must not look like a gradient.
+        a = jax.tree.map(lambda x: jnp.where(ok, x, jnp.nan), a)
+        g = jax.tree.map(lambda x: jnp.where(ok, x, jnp.nan), g)
+        return a, jnp.zeros_like(ts), g
+
+    run.defvjp(fwd, bwd)
+    return run(y0, ts, diff)
+
