@@ -1,0 +1,189 @@
+"""Physics throughput of contactjax.sim.simulate (MJX, batched) vs MuJoCo's C engine.
+
+Question: how many physics steps per second does the batched MJX rollout of the pusher + box
+scene reach at batch 1k / 4k / 16k / 65k (`--size full`; 64 / 256 on CPU with `--size small`),
+and how does that compare, in the same run, with MuJoCo's C engine stepping the same scene with
+`mujoco.rollout` on all host threads? Compile time is reported apart. The rows also give the
+dataset's contact statistics (finger-object contact fraction, label agreement) and the solver
+accuracy of the configured iterations (MJX vs C engine with 100 iterations).
+
+MJX rows time `jit(vmap(scan))` of `contactjax.sim.rollout` (recording every frame: poses,
+velocities, sensors, contacts), i.e. the real data-generation program, not a bare mjx.step loop.
+The C-engine row times open-loop `mujoco.rollout.rollout` of the same scene and controls (no
+recording beyond its state/sensor outputs), so the ratio is conservative for MJX.
+
+Prediction (written before the GPU run): on one H100, the single-box scene with 4 solver / 8
+line-search iterations reaches ~3e6 steps/s at batch 16k-65k (GPU.md saw 4.9e6 for a bare
+mjx.step loop on an H200 with these settings; our rollout adds the rne_postconstraint of the
+force/torque sensors and per-frame recording), vs ~1e6 for the C engine on 16 cores: ratio ~3x.
+
+    python benchmarks/bench_sim.py [--size small|full] [--out FILE] [--device auto|cpu|gpu]
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+if __package__ in (None, ""):  # run as a script: make the repository root importable
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import jax
+import numpy as np
+
+from benchmarks import _common as C
+
+# n_frames = DataConfig's default, so the contact figures are those of the default dataset
+SIZES = {"small": {"batches": [32, 128], "n_frames": 40, "c_batch": 32, "repeats": 2},
+         "full": {"batches": [1024, 4096, 16384, 65536], "n_frames": 40, "c_batch": 4096,
+                  "repeats": 3}}
+
+
+def _device(name: str):
+    if name == "auto":
+        return jax.devices()[0]
+    platform = {"gpu": "gpu", "cpu": "cpu"}[name]
+    try:
+        return jax.devices(platform)[0]
+    except RuntimeError as e:
+        raise ValueError(f"--device {name}: no such JAX device ({e})") from e
+
+
+def _c_engine(scene, params, ctrl_frames: np.ndarray, frame_skip: int, nthread: int
+              ) -> dict[str, float]:
+    """mujoco.rollout of the nominal scene: B trajectories, controls held for frame_skip steps."""
+    import mujoco
+    from mujoco import rollout
+
+    m = scene.model
+    b = ctrl_frames.shape[0]
+    control = np.repeat(ctrl_frames, frame_skip, axis=1).astype(np.float64)  # [B, steps, nu]
+    nstep = control.shape[1]
+    d = mujoco.MjData(m)
+    spec = mujoco.mjtState.mjSTATE_FULLPHYSICS
+    init = np.zeros((b, mujoco.mj_stateSize(m, spec)))
+    qpos0, qvel0 = np.asarray(params.qpos0, np.float64), np.asarray(params.qvel0, np.float64)
+    for i in range(b):
+        d.qpos[:], d.qvel[:] = qpos0[i], qvel0[i]
+        mujoco.mj_getState(m, d, init[i], spec)
+    datas = [mujoco.MjData(m) for _ in range(nthread)]
+
+    def run():
+        rollout.rollout(m, datas, init, control, persistent_pool=True)
+
+    t = C.time_fn(run, repeats=3, warmup=1)
+    return {"steps": b * nstep, "median_s": t["median_s"]}
+
+
+def _accuracy(scene, params, qpos: np.ndarray, ctrl: np.ndarray, frame_skip: int, n: int,
+              horizon: int) -> dict[str, float]:
+    """Max |qpos| difference after `horizon` frames: C engine with the configured iterations vs
+    MJX, and vs the C engine with 100 solver iterations (same controls, same initial state)."""
+    import mujoco
+
+    from contactjax.sim.rollout import mj_model_for
+
+    diffs_mjx, diffs_it = [], []
+    for i in range(n):
+        m = mj_model_for(scene, params, i)
+        m100 = mj_model_for(scene, params, i)
+        m100.opt.iterations, m100.opt.ls_iterations = 100, 50
+        out = []
+        for model in (m, m100):
+            d = mujoco.MjData(model)
+            d.qpos[:] = np.asarray(params.qpos0[i])
+            for t in range(horizon):
+                d.ctrl[:] = ctrl[i, t]
+                for _ in range(frame_skip):
+                    mujoco.mj_step(model, d)
+            out.append(d.qpos.copy())
+        q_mjx = qpos[i, horizon] if horizon < qpos.shape[1] else None
+        if q_mjx is not None:
+            diffs_mjx.append(np.abs(q_mjx - out[0]).max())
+        diffs_it.append(np.abs(out[0] - out[1]).max())
+    return {"c_vs_mjx": float(np.median(diffs_mjx)) if diffs_mjx else float("nan"),
+            "iters_vs_100": float(np.median(diffs_it))}
+
+
+def main(argv: list[str] | None = None) -> dict[str, Any]:
+    p = C.parser(__doc__.split("\n")[0])
+    p.add_argument("--device", choices=("auto", "cpu", "gpu"), default="auto")
+    args = p.parse_args(argv)
+    size = C.resolve_size(args.size)
+    sz = SIZES[size]
+    dev = _device(args.device)
+
+    from mujoco import mjx
+
+    from contactjax.config import SimConfig
+    from contactjax.sim import rollout as ro
+
+    cfg = SimConfig()
+    n_frames = sz["n_frames"]
+    steps_per_traj = n_frames * cfg.frame_skip
+    rows: list[dict[str, Any]] = []
+    nthread = C._cpu_count()
+    with jax.default_device(dev):
+        scene, _, sampler, roll = ro._programs(cfg, n_frames)
+        mx = mjx.put_model(scene.model)
+        last = None
+        for b in sz["batches"]:
+            params = jax.block_until_ready(sampler(jax.random.split(jax.random.key(b), b)))
+            compiled, t_compile = C.compile_time(roll, mx, params)
+            t = C.time_fn(lambda f=compiled, x=params: C.block(f(mx, x)), repeats=sz["repeats"],
+                          warmup=1)
+            out = compiled(mx, params)
+            contact_true = np.asarray(out["contact_true"])
+            label = np.asarray(out["contact"])
+            status = np.asarray(out["status"])
+            rows.append({
+                "engine": "mjx (contactjax.sim)", "device": dev.device_kind, "batch": b,
+                "steps_per_s": b * steps_per_traj / t["median_s"],
+                "compile_s": t_compile, "run_s": t["median_s"],
+                "contact_frac": float(contact_true.mean()),
+                "label_agree": float((contact_true == label).mean()),
+                "flagged": int((status != 0).sum()),
+                "peak_mem_gb": (C.peak_memory_bytes() or 0) / 1e9 or None,
+            })
+            last = (params, out)
+        params, out = last
+        cb = min(sz["c_batch"], sz["batches"][-1])
+        sub = jax.tree.map(lambda x: np.asarray(x[:cb]), params)
+        c = _c_engine(scene, sub, np.asarray(out["ctrl"][:cb]), cfg.frame_skip, nthread)
+        c_rate = c["steps"] / c["median_s"]
+        rows.append({"engine": f"mujoco C rollout ({nthread} threads)", "device": "host CPU",
+                     "batch": cb, "steps_per_s": c_rate, "compile_s": 0.0,
+                     "run_s": c["median_s"]})
+        for r in rows[:-1]:
+            r["vs_C"] = r["steps_per_s"] / c_rate
+        acc = _accuracy(scene, jax.tree.map(lambda x: np.asarray(x[:8]), params),
+                        np.asarray(out["qpos"][:8]), np.asarray(out["ctrl"][:8]),
+                        cfg.frame_skip, 8, min(8, n_frames - 1))
+    best = max(rows[:-1], key=lambda r: r["steps_per_s"])
+    notes = [
+        f"scene: pusher + 1 box, timestep {cfg.timestep}s, frame_skip {cfg.frame_skip}, "
+        f"{n_frames} frames = {steps_per_traj} physics steps per trajectory, solver "
+        f"iterations {cfg.solver_iterations} / ls {cfg.ls_iterations}",
+        f"best MJX: {best['steps_per_s']:.3g} steps/s at batch {best['batch']} = "
+        f"{best['vs_C']:.2f}x the C engine ({c_rate:.3g} steps/s on {nthread} threads)",
+        f"contact (finger-object, MJX contacts) in {best['contact_frac']:.3f} of frames; F/T "
+        f"label agrees on {best['label_agree']:.4f}",
+        f"accuracy after {min(8, n_frames - 1)} frames (median max|dqpos|, 8 traj): C vs MJX "
+        f"{acc['c_vs_mjx']:.2e}; C {cfg.solver_iterations} vs 100 iterations "
+        f"{acc['iters_vs_100']:.2e}",
+        "prediction (H100, before running): ~3e6 steps/s at 16k-65k, ~3x the C engine on 16 "
+        "cores",
+        f"XLA_FLAGS={os.environ.get('XLA_FLAGS', '')!r}",
+    ]
+    return C.report("sim", rows, args.out, notes=notes,
+                    columns=["engine", "device", "batch", "steps_per_s", "vs_C", "compile_s",
+                             "run_s", "contact_frac", "label_agree", "flagged", "peak_mem_gb"])
+
+
+if __name__ == "__main__":
+    t0 = time.perf_counter()
+    main()
+    print(f"  total {time.perf_counter() - t0:.1f}s")
