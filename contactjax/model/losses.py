@@ -20,14 +20,36 @@ length or latent size, and so that weights transfer between presets):
   ||x(t_i) - x̂(t_i)||^2 over all 2*latent_dim components, divided by 2*latent_dim (mean over
   components), then the mean over windows and times. Optionally divided by the (stop-gradient)
   variance of the targets, see `rollout_loss`.
+
+The full objective (`loss_terms`, eq. 20) on a training window `Batch` (CONTRACTS.md):
+- the encoder sees the K frames of every window time t_0..t_H (frames[:, i:i+K]), giving
+  x(t_0..t_H); the reconstruction terms (eqs. 14, 15) and the contact term (eq. 16) apply at
+  every one of those H+1 times, for both x_m and x_e (one shared decoder);
+- the rollout (eq. 18) starts from the encoder's x(t_0) and integrates under Batch.u, held on each
+  frame interval dt (so a window interval S*dt holds S control switches); L^d (eq. 19) compares it
+  with the encoder's x(t_1..t_H);
+- the rollout target and scale follow ModelConfig.rollout_target / rollout_scale:
+  "grad" + "none" is the proposal's literal loss. Latent collapse (L^d alone is minimised by
+  shrinking every latent towards a constant) is resisted by the decoder terms, which need
+  informative latents; "variance" removes the incentive altogether by making L^d scale-free, and
+  "stop" removes the encoder's gradient through the target (the encoder is then moved by L^d
+  only through the rollout's start). The trainer measures which trains best.
 """
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import jax
 import jax.numpy as jnp
 
-from contactjax._types import Array
+from contactjax._types import Array, PyTree
+from contactjax.config import LossWeights
+from contactjax.model import model
+from contactjax.model.model import ModelSpec
+
+if TYPE_CHECKING:
+    from contactjax.data.windows import Batch
 
 
 def sigmoid_cross_entropy(logits: Array, labels: Array) -> Array:
@@ -123,7 +145,87 @@ def rollout_loss(x_hat: Array, x_target: Array, *, target: str = "grad", scale: 
     return err
 
 
+TERM_NAMES = ("mask_m", "mask_e", "flow_m", "flow_e", "contact", "dynamics")
+
+
+def _window_inputs(frames: Array, K: int, n_times: int) -> Array:
+    """[B, K+H, ...] -> [B, H+1, K, ...]: the K encoder frames of every window time."""
+    idx = jnp.arange(n_times)[:, None] + jnp.arange(K)[None, :]
+    return frames[:, idx]
+
+
+def loss_terms(params: PyTree, spec: ModelSpec, batch: Batch, *,
+               stats: bool = False) -> dict[str, Array]:
+    """The unweighted terms of eq. 20 on a training window batch.
+
+    Args:
+      params: `model.init_params` params.
+      spec: the model spec (K, image size, channels, ModelConfig, ODEConfig).
+      batch: a `contactjax.data.windows.Batch` (frames [B, K+H, Hh, Wh, C], masks and flows at
+        t_0..t_H, contact [B, H+1], u [B, H*S, control_dim], dt []).
+      stats: also return diagnostics (float32 scalars): "ode_status" (0 = success),
+        "ode_steps", "latent_std" (mean std of the encoder's latents over the batch: watch it
+        for collapse), "contact_acc" (accuracy of ĉ > 0.5 at t_0..t_H).
+
+    Returns:
+      {"mask_m", "mask_e", "flow_m", "flow_e", "contact", "dynamics"}: [] float32 each
+      (the LossWeights field names), plus the diagnostics when `stats`. If the ODE solve fails
+      inside jit the unreached rollout times are NaN, so "dynamics" is NaN (the trainer skips
+      such steps).
+
+    Raises:
+      ValueError: batch shapes inconsistent with the spec (checked at trace time).
+    """
+    cfg = spec.model
+    B, n_frames = batch.frames.shape[:2]
+    n_times = batch.mask_m.shape[1]
+    H = n_times - 1
+    if batch.frames.shape[2:] != (spec.height, spec.width, spec.n_channels):
+        raise ValueError(f"batch.frames has shape {batch.frames.shape}; expected "
+                         f"[B, K+H, {spec.height}, {spec.width}, {spec.n_channels}]")
+    if H < 1 or n_frames != spec.K + H:
+        raise ValueError(f"batch.frames has {n_frames} frames and the labels {n_times} times; "
+                         f"expected K + H = {spec.K} + {H} frames and H >= 1")
+    if batch.u.ndim != 3 or batch.u.shape[0] != B or batch.u.shape[1] % H \
+            or batch.u.shape[2] != spec.control_dim:
+        raise ValueError(f"batch.u has shape {batch.u.shape}; expected [B={B}, H*S (a multiple "
+                         f"of H={H}), {spec.control_dim}]")
+    S = batch.u.shape[1] // H
+
+    inputs = _window_inputs(batch.frames, spec.K, n_times)  # [B, H+1, K, Hh, Wh, C]
+    x = model.encode(params, spec, inputs.reshape((B * n_times,) + inputs.shape[2:]))
+    x = x.reshape(B, n_times, spec.state_dim)
+
+    dec = model.decode(params, spec, x)
+    terms = {
+        "mask_m": mask_loss(dec["mask_m"], batch.mask_m),
+        "mask_e": mask_loss(dec["mask_e"], batch.mask_e),
+        "flow_m": flow_loss(dec["flow_m"], batch.flow_m, batch.mask_m),
+        "flow_e": flow_loss(dec["flow_e"], batch.flow_e, batch.mask_e),
+    }
+    c_logits = model.contact_logits(params, spec, x)
+    terms["contact"] = contact_loss(c_logits, batch.contact)
+
+    ts = jnp.arange(H * S + 1, dtype=jnp.float32) * jnp.asarray(batch.dt, jnp.float32)
+    roll = model.rollout(params, spec, x[:, 0], batch.u, ts)
+    x_hat = roll.x[:, S::S]  # the window times t_1..t_H
+    terms["dynamics"] = rollout_loss(x_hat, x[:, 1:], target=cfg.rollout_target,
+                                     scale=cfg.rollout_scale)
+    if stats:
+        terms["ode_status"] = roll.status.astype(jnp.float32)
+        terms["ode_steps"] = roll.num_steps.astype(jnp.float32)
+        terms["latent_std"] = jnp.mean(jnp.std(x.reshape(-1, spec.state_dim), axis=0))
+        terms["contact_acc"] = jnp.mean(((c_logits > 0) == (batch.contact > 0.5))
+                                        .astype(jnp.float32))
+    return terms
+
+
+def total_loss(terms: dict[str, Array], weights: LossWeights) -> Array:
+    """Eq. 20 with per-term weights: sum over TERM_NAMES of weights.<name> * terms[name]."""
+    return sum(getattr(weights, n) * terms[n] for n in TERM_NAMES)
+
+
 __all__ = [
-    "ROLLOUT_SCALES", "ROLLOUT_TARGETS", "contact_loss", "flow_loss", "mask_loss",
-    "rollout_loss", "sigmoid_cross_entropy",
+    "ROLLOUT_SCALES", "ROLLOUT_TARGETS", "TERM_NAMES", "contact_loss", "flow_loss",
+    "loss_terms", "mask_loss", "rollout_loss", "sigmoid_cross_entropy", "total_loss",
 ]
