@@ -75,6 +75,7 @@ class Task:
       term_names: the loss terms, in the order they are logged.
       eval_terms: (params, eval_data) -> {name: [] float32}; default: mean of `loss_terms` over
         the leading axis of eval_data (a stacked batch [E, ...]).
+      aux_names: diagnostics that `loss_terms` also returns (logged, not in the total).
     """
 
     init_params: Callable[[PRNGKey], PyTree]
@@ -83,6 +84,7 @@ class Task:
     batch_size: int
     term_names: tuple[str, ...]
     eval_terms: Callable[[PyTree, Any], dict[str, Array]] | None = None
+    aux_names: tuple[str, ...] = ()
 
 
 def init_state(task: Task, optimizer: Any, key: PRNGKey, weights: dict[str, float],
@@ -150,13 +152,14 @@ def _train_step(task: Task, optimizer: Any, state: TrainState, data: Any, batch:
             params=keep(new_params, state.params), opt_state=keep(new_opt, state.opt_state),
             step=state.step + 1, skipped=state.skipped + (~ok).astype(jnp.int32),
             streak=jnp.where(ok, 0, state.streak + 1).astype(jnp.int32))
-        m = {k: terms[k].astype(jnp.float32) for k in names}
+        m = {k: terms[k].astype(jnp.float32) for k in (*names, *task.aux_names)}
         m.update(loss=total.astype(jnp.float32), grad_norm=info.grad_norm.astype(jnp.float32),
                  lr=info.lr.astype(jnp.float32), ok=ok, active=jnp.asarray(True))
         return new_state, m
 
     def idle(state):
-        m = {k: jnp.zeros((), jnp.float32) for k in (*names, "loss", "grad_norm", "lr")}
+        m = {k: jnp.zeros((), jnp.float32)
+             for k in (*names, *task.aux_names, "loss", "grad_norm", "lr")}
         m.update(ok=jnp.asarray(False), active=jnp.asarray(False))
         return state, m
 
@@ -164,7 +167,10 @@ def _train_step(task: Task, optimizer: Any, state: TrainState, data: Any, batch:
 
 
 def _reduce_call(ms: dict[str, Array], names: Sequence[str]) -> dict[str, Array]:
-    """Per-call metrics from per-step ones [n]: means over good steps, counts, last lr."""
+    """Per-call metrics from per-step ones [n]: means over good steps, counts, last lr.
+
+    `names`: the per-step values averaged (loss terms and diagnostics).
+    """
     ok = ms["ok"].astype(jnp.float32)
     n_ok = jnp.sum(ok)
     out = {}
@@ -192,7 +198,7 @@ def make_call(task: Task, optimizer: Any, n_steps: int) -> Callable:
             return _train_step(task, optimizer, s, data, x, total_steps)
 
         state, ms = jax.lax.scan(body, state, xs, length=n_steps)
-        return state, _reduce_call(ms, task.term_names)
+        return state, _reduce_call(ms, (*task.term_names, *task.aux_names))
 
     return call
 

@@ -27,9 +27,6 @@ from contactjax.train import checkpoint as ckpt
 from contactjax.train import engine
 from contactjax.train.engine import RunResult, StopFlag, Task, TrainState
 
-# A run with this many consecutive skipped (non-finite) steps has diverged.
-MAX_STREAK = 20
-
 
 class TrainingDiverged(RuntimeError):
     """The loss, gradient or update stayed non-finite; the last good checkpoint is kept."""
@@ -185,7 +182,7 @@ def train_task(task: Task, configs: Sequence[Config], run_dirs: Sequence[str | P
         task, optimizer, state, data, run_dirs=run_dirs, total_steps=tc.steps,
         steps_per_call=tc.steps_per_call, checkpoint_every=tc.checkpoint_every,
         eval_every=tc.eval_every, save_checkpoint=save, eval_data=eval_data, stream=stream,
-        sweep=sweep, max_streak=MAX_STREAK, progress=progress, callback=callback, stop=stop)
+        sweep=sweep, max_streak=tc.nan_patience, progress=progress, callback=callback, stop=stop)
 
 
 def raise_if_diverged(results: Sequence[RunResult]) -> None:
@@ -195,5 +192,208 @@ def raise_if_diverged(results: Sequence[RunResult]) -> None:
         raise TrainingDiverged("; ".join(f"{r.run_dir}: {r.message}" for r in bad))
 
 
-__all__ = ["MAX_STREAK", "TrainingDiverged", "fresh_state", "make_optimizer",
-           "raise_if_diverged", "train_task"]
+# ---------------------------------------------------------------------------- the real model
+
+AUX_NAMES = ("ode_steps", "latent_std", "contact_acc")
+
+
+def model_task(config: Config, *, streamed: bool = False) -> Task:
+    """The Task of the model of `config`: eq. 20's six terms on Batches of `config.data`.
+
+    Training batches are sampled on device from a `Pool` (`sample_batch`, keyed by step), or,
+    with `streamed`, come from the host. Evaluation data is `(pool, traj, t0)` with index arrays
+    [E, B] (see `eval_indices`): windows are gathered inside the jitted evaluation, so only the
+    compact pool sits in memory.
+    """
+    from contactjax.data.windows import gather_windows, sample_batch
+    from contactjax.model import losses, model
+
+    spec = model.ModelSpec.from_config(config)
+    data_cfg = config.data
+
+    def init(key):
+        return model.init_params(key, spec)
+
+    def terms(params, batch):
+        return losses.loss_terms(params, spec, batch, stats=True)
+
+    def sample(pool, key):
+        return sample_batch(pool, key, data_cfg)
+
+    def eval_terms(params, ev):
+        pool, traj, t0 = ev
+
+        def one(idx):
+            return terms(params, gather_windows(pool, idx[0], idx[1], data_cfg))
+
+        out = jax.lax.map(one, (traj, t0))
+        return {k: jnp.mean(v) for k, v in out.items()}
+
+    return Task(init_params=init, loss_terms=terms, sample=None if streamed else sample,
+                batch_size=data_cfg.batch_size, term_names=losses.TERM_NAMES,
+                eval_terms=eval_terms, aux_names=AUX_NAMES)
+
+
+def eval_indices(pool: Any, config: Config, n_batches: int | None = None
+                 ) -> tuple[np.ndarray, np.ndarray]:
+    """A fixed, evenly spread set of held-out windows: (traj, t0), each [E, B] int32.
+
+    Windows are taken at evenly spaced positions of the list of every valid window of the
+    pool's usable trajectories (deterministic; repeats only if the pool has fewer windows).
+
+    Raises:
+      ValueError: if the pool has no usable trajectory.
+    """
+    from contactjax.data.windows import all_windows
+
+    E = config.train.eval_batches if n_batches is None else n_batches
+    B = config.data.batch_size
+    traj, t0 = all_windows(np.asarray(pool.ok), int(pool.mask_m.shape[1]), config.data)
+    if traj.size == 0:
+        raise ValueError("eval pool: no usable trajectory (all flagged by the sim)")
+    pick = np.linspace(0, traj.size - 1, E * B).round().astype(np.int64)
+    return traj[pick].reshape(E, B), t0[pick].reshape(E, B)
+
+
+def make_pools(config: Config) -> tuple[Any, Any]:
+    """(train_pool, eval_pool) simulated and rendered on the default device.
+
+    The dataset key is jax.random.key(DataConfig.seed), as on disk (`data.device.make_pools`).
+
+    Raises:
+      ValueError: if DataConfig.eval_traj is 0 or no trajectory is usable.
+    """
+    from contactjax.data.device import check_pool
+    from contactjax.data.device import make_pools as _make_pools
+
+    if config.data.eval_traj == 0:
+        raise ValueError("DataConfig.eval_traj=0: training needs held-out trajectories")
+    train_pool, eval_pool = _make_pools(jax.random.key(config.data.seed), config)
+    check_pool(train_pool)
+    check_pool(eval_pool)
+    return train_pool, eval_pool
+
+
+def load_pools(data_dir: str | Path, config: Config) -> tuple[Any, Any]:
+    """(train_pool, eval_pool) read from a dataset on disk (verified) and put on device."""
+    from contactjax.data.device import check_pool
+    from contactjax.data.shards import open_dataset
+
+    pools = tuple(jax.device_put(open_dataset(data_dir, config, split).to_pool())
+                  for split in ("train", "eval"))
+    for p in pools:
+        check_pool(p)
+    return pools
+
+
+def disk_stream(data_dir: str | Path, config: Config) -> Callable[[int], Iterator[Any]]:
+    """`stream(step)`: the dataset's shuffled batches from `step` on (endless epochs).
+
+    Deterministic in TrainConfig.seed, so a resumed run reads the same batches (the first
+    `step` batches are generated and dropped: exact, at some host cost).
+    """
+    import itertools
+
+    from contactjax.data.shards import open_dataset
+
+    ds = open_dataset(data_dir, config, "train")
+
+    def stream(step: int) -> Iterator[Any]:
+        return itertools.islice(ds.batches(config.train.seed, epochs=None), step, None)
+
+    return stream
+
+
+@dataclasses.dataclass
+class TrainResult:
+    """What `train` / `train_sweep` return.
+
+    Fields:
+      results: one RunResult per run (run_dir, status, step, message, checkpoint_step).
+      params: the final parameters of each run (host numpy pytrees).
+    """
+
+    results: list[RunResult]
+    params: list[Any]
+
+
+def train(config: Config, run_dir: str | Path, *, pools: tuple[Any, Any] | None = None,
+          data_dir: str | Path | None = None, stream: bool = False, resume: bool = True,
+          progress: bool = True, stop: StopFlag | None = None) -> TrainResult:
+    """Trains the model of `config` into `run_dir` (config.json, checkpoint.ckpt, metrics.jsonl).
+
+    Args:
+      config: the run (ModelConfig.kind picks the residual model or the black box).
+      run_dir: output directory; an existing checkpoint of the same config is resumed.
+      pools: (train_pool, eval_pool) already on device (the main job shares them between
+        models); default: simulate them (`make_pools`) or read `data_dir`.
+      data_dir: a dataset written by `generate_dataset` with this config (verified).
+      stream: with data_dir, stream host batches instead of loading the split into device
+        memory (for datasets larger than the device).
+      resume, progress, stop: see `train_task`.
+
+    Returns:
+      TrainResult; its run's status is "finished" or "interrupted" (by SIGINT/SIGTERM, with a
+      checkpoint written).
+
+    Raises:
+      TrainingDiverged: the loss stayed non-finite for TrainConfig.nan_patience steps; the
+        last good checkpoint is kept in run_dir.
+      ValueError: bad arguments, or run_dir holds a run with another configuration.
+    """
+    return _train_runs([config], [Path(run_dir)], pools=pools, data_dir=data_dir,
+                       stream=stream, resume=resume, progress=progress, stop=stop, sweep=False)
+
+
+def train_sweep(configs: Sequence[Config], run_dir: str | Path, *,
+                pools: tuple[Any, Any] | None = None, data_dir: str | Path | None = None,
+                stream: bool = False, resume: bool = True, progress: bool = True,
+                stop: StopFlag | None = None) -> TrainResult:
+    """Trains the runs of a sweep (see `sweep.sweep_configs`) as one vmapped program.
+
+    Run i goes to run_dir/run_{i:03d}/ (its own config.json, checkpoint.ckpt, metrics.jsonl).
+    A run that diverges is stopped (its last good checkpoint kept) while the others go on; its
+    RunResult says so. With streamed disk data every run sees the same batch order.
+
+    Raises:
+      ValueError: runs that differ in a setting that cannot vary under vmap.
+    """
+    from contactjax.train.sweep import run_name
+
+    dirs = [Path(run_dir) / run_name(i) for i in range(len(configs))]
+    return _train_runs(list(configs), dirs, pools=pools, data_dir=data_dir, stream=stream,
+                       resume=resume, progress=progress, stop=stop, sweep=True)
+
+
+def _train_runs(configs, dirs, *, pools, data_dir, stream, resume, progress, stop, sweep):
+    config = configs[0]
+    if stream and data_dir is None:
+        raise ValueError("stream=True needs data_dir (a dataset on disk)")
+    if pools is not None and data_dir is not None:
+        raise ValueError("pools and data_dir: give one data source, not both")
+    if stream:
+        from contactjax.data.shards import open_dataset
+
+        eval_pool = jax.device_put(open_dataset(data_dir, config, "eval").to_pool())
+        train_pool, source = None, disk_stream(data_dir, config)
+    else:
+        if pools is None:
+            pools = load_pools(data_dir, config) if data_dir is not None else make_pools(config)
+        train_pool, eval_pool = pools
+        source = None
+    task = model_task(config, streamed=stream)
+    traj, t0 = eval_indices(eval_pool, config)
+    eval_data = (eval_pool, jnp.asarray(traj), jnp.asarray(t0))
+    state, results = train_task(task, configs, dirs, data=train_pool, eval_data=eval_data,
+                                stream=source, sweep=sweep, resume=resume, progress=progress,
+                                stop=stop)
+    if not sweep:
+        raise_if_diverged(results)
+    host = engine.to_host(state.params)
+    params = [engine.index_run(host, i) for i in range(len(dirs))] if sweep else [host]
+    return TrainResult(results=results, params=params)
+
+
+__all__ = ["AUX_NAMES", "TrainResult", "TrainingDiverged", "disk_stream", "eval_indices",
+           "fresh_state", "load_pools", "make_optimizer", "make_pools", "model_task",
+           "raise_if_diverged", "train", "train_sweep", "train_task"]

@@ -55,3 +55,78 @@ def config(**train) -> Config:
                 checkpoint_every=10, seed=0)
     base.update(train)
     return Config(train=TrainConfig(**base))
+
+
+# ---------------------------------------------------------------------------- a synthetic pool
+
+
+def synthetic_record(seed: int, n: int, t: int, hw: int = 16) -> dict:
+    """Tiny rendered trajectories without the simulator: a pusher square moving with the
+    velocity ctrl[:2] (px per frame) and an object square gliding at its own velocity,
+    bouncing off the borders and carried along while the pusher touches it. Masks, flows
+    (pixels per frame), contact and RGB-D frames are consistent with each other, so every loss
+    term has something to learn."""
+    import numpy as np
+
+    rng = np.random.default_rng(seed)
+    ctrl = np.zeros((n, t, 5), np.float32)
+    # Drifts with a common direction: a decoder can first learn the mean flow, then the rest.
+    ctrl[:, :, :2] = np.clip(0.6 + rng.uniform(-0.3, 0.3, (n, 1, 2))
+                             + rng.normal(0, 0.1, (n, t, 2)), -1, 1)
+    lo, hi = 2.0, hw - 3.0
+    pm = np.zeros((n, t, 2))
+    pe = np.zeros((n, t, 2))
+    pm[:, 0] = rng.uniform(lo, hi, (n, 2))
+    pe[:, 0] = rng.uniform(lo, hi, (n, 2))
+    ve = 0.8 + rng.uniform(-0.3, 0.3, (n, 2))
+    contact = np.zeros((n, t), np.uint8)
+    for k in range(1, t):
+        pm[:, k] = np.clip(pm[:, k - 1] + 1.5 * ctrl[:, k - 1, :2], lo, hi)
+        touch = np.max(np.abs(pm[:, k] - pe[:, k - 1]), axis=1) < 4.0
+        contact[:, k] = touch
+        step = np.where(touch[:, None], pm[:, k] - pm[:, k - 1], ve)
+        nxt = pe[:, k - 1] + step
+        bounce = (nxt < lo) | (nxt > hi)
+        ve = np.where(bounce, -ve, ve)
+        pe[:, k] = np.clip(nxt, lo, hi)
+    yy, xx = np.mgrid[0:hw, 0:hw]
+
+    def square(p):  # [n, t, 2] (x, y) -> masks [n, t, hw, hw]
+        return ((np.abs(xx - p[..., 0, None, None]) <= 2.0)
+                & (np.abs(yy - p[..., 1, None, None]) <= 2.0)).astype(np.uint8)
+
+    mask_m, mask_e = square(pm), square(pe)
+    vm = np.diff(pm, axis=1, append=pm[:, -1:])  # displacement over the next frame interval
+    vo = np.diff(pe, axis=1, append=pe[:, -1:])
+    flow_m = (mask_m[..., None] * vm[:, :, None, None, :]).astype(np.float16)
+    flow_e = (mask_e[..., None] * vo[:, :, None, None, :]).astype(np.float16)
+    rgb = np.full((n, t, hw, hw, 3), 90, np.uint8)
+    rgb[mask_e > 0] = (40, 60, 220)
+    rgb[mask_m > 0] = (220, 50, 40)
+    depth = np.where((mask_m | mask_e) > 0, 0.7, 0.8).astype(np.float16)
+    return {"rgb": rgb, "depth": depth, "mask_m": mask_m, "mask_e": mask_e, "flow_m": flow_m,
+            "flow_e": flow_e, "contact": contact, "ctrl": ctrl,
+            "status": np.zeros((n,), np.int32), "visible": np.ones((n, t), np.uint8)}
+
+
+def tiny_model_config(**train):
+    from contactjax.config import DataConfig, ModelConfig, RenderConfig
+
+    base = dict(steps=80, lr=3e-3, warmup_steps=5, steps_per_call=10, eval_every=40,
+                checkpoint_every=40, eval_batches=2)
+    base.update(train)
+    return Config(
+        data=DataConfig(n_traj=8, n_frames=12, K=3, H=3, batch_size=8, eval_traj=4),
+        render=RenderConfig(width=16, height=16),
+        model=ModelConfig(latent_dim=4, enc_channels=(8, 16), dec_channels=(16, 8),
+                          mlp_width=16, mlp_depth=1, classifier_width=16),
+        train=TrainConfig(**base))
+
+
+def tiny_pools(config):
+    from contactjax.data.shards import pool_from_record
+
+    d = config.data
+    return tuple(pool_from_record(synthetic_record(s, n, d.n_frames, config.render.height),
+                                  config.render.channels, 0.025)
+                 for s, n in ((0, d.n_traj), (1, d.eval_traj)))

@@ -17,7 +17,7 @@ from _train_helpers import config, eval_data, make_data, make_task
 from contactjax.nn import serialize
 from contactjax.train import checkpoint as ckpt
 from contactjax.train.engine import StopFlag, read_metrics
-from contactjax.train.trainer import MAX_STREAK, TrainingDiverged, raise_if_diverged, train_task
+from contactjax.train.trainer import TrainingDiverged, raise_if_diverged, train_task
 
 HERE = Path(__file__).parent
 
@@ -144,7 +144,7 @@ def test_nan_stops_and_keeps_the_last_good_checkpoint(tmp_path, data):
     train = read_metrics(tmp_path / "metrics.jsonl")
     first_bad = next(r for r in train if r["skipped"] > 0)
     assert train[-1]["step"] < 200  # stopped early
-    assert train[-1]["skipped_total"] >= MAX_STREAK
+    assert train[-1]["skipped_total"] >= config().train.nan_patience
     tree, meta = ckpt.load_checkpoint(tmp_path)
     # The kept checkpoint is the last one before the first skipped step, and it is finite.
     assert meta["step"] == (first_bad["step"] - 5)
