@@ -221,7 +221,7 @@ def test_camera_that_sees_no_object_warns(scene_model, jit_frame):
         object_visibility(stacked, warn_below=2.0)
 
 
-def test_bad_input_raises(scene_model):
+def test_bad_input_raises(scene_model, jit_frame):
     model, data, info = scene_model
     with pytest.raises(ValueError, match=r"RenderConfig.width=4"):
         RenderConfig(width=4)
@@ -251,7 +251,7 @@ def test_bad_input_raises(scene_model):
         render_frame(scene, frame_state_from_mjdata(model, data)._replace(
             geom_xpos=jnp.zeros((3, 3))))
     with pytest.raises(ValueError, match=r"unknown channel 'normals'"):
-        image_channels(render_trajectories(scene, traj), ("rgb", "normals"))
+        image_channels(jit_frame(scene, frame_state_from_mjdata(model, data)), ("rgb", "normals"))
 
 
 class _Traj(NamedTuple):
