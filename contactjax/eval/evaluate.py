@@ -261,46 +261,24 @@ class LoadedRun:
 
 
 def load_run(run_dir: str | Path, name: str | None = None) -> LoadedRun:
-    """Reads run_dir/config.json and the parameters of run_dir/checkpoint.ckpt.
+    """Loads a run directory through the public API (`contactjax.load`) plus its config.
 
     Raises:
       FileNotFoundError: if the directory has no config.json or checkpoint.
+      ValueError: a checkpoint that does not match its config (see `contactjax.load`).
     """
-    from contactjax.model.model import ModelSpec, init_params
-    from contactjax.train.checkpoint import load_checkpoint, read_config
+    from contactjax.model.api import load
+    from contactjax.nn import serialize
+    from contactjax.train.checkpoint import checkpoint_path, read_config
 
     path = Path(run_dir)
     if not (path / "config.json").exists():
         raise FileNotFoundError(f"{path}: not a run directory (no config.json); expected the "
                                 f"output of `contactjax train`")
-    config = read_config(path)
-    spec = ModelSpec.from_config(config)
-    tree, meta = load_checkpoint(path)
-    # without a template the reader drops empty sub-dicts (parameter-free layers): graft the
-    # saved leaves onto the structure of freshly initialised parameters
-    template = jax.eval_shape(lambda: init_params(jax.random.key(0), spec))
-    params = _graft(tree["params"], template, "params")
-    return LoadedRun(name=name or path.name, path=path, config=config, spec=spec,
-                     params=params, step=int(meta.get("step", -1)))
-
-
-def _graft(saved: Any, template: Any, where: str) -> Any:
-    """`saved` (nested dicts/lists of arrays) in the structure of `template`, shapes checked."""
-    if isinstance(template, dict):
-        if not isinstance(saved, dict):
-            saved = {}
-        return {k: _graft(saved.get(k, {}), v, f"{where}/{k}") for k, v in template.items()}
-    if isinstance(template, list | tuple):
-        if not isinstance(saved, list | tuple) or len(saved) != len(template):
-            raise ValueError(f"checkpoint: {where} does not match the run's model config "
-                             f"(expected a sequence of {len(template)})")
-        return type(template)(_graft(s, t, f"{where}/{i}")
-                              for i, (s, t) in enumerate(zip(saved, template, strict=True)))
-    arr = jnp.asarray(saved)
-    if arr.shape != template.shape:
-        raise ValueError(f"checkpoint: {where} has shape {arr.shape}, the run's model config "
-                         f"expects {template.shape}")
-    return arr.astype(template.dtype)
+    model = load(path)
+    meta = serialize.load_metadata(checkpoint_path(path))
+    return LoadedRun(name=name or path.name, path=path, config=read_config(path),
+                     spec=model.spec, params=model.params, step=int(meta.get("step", -1)))
 
 
 def expand_run_dirs(paths: Iterable[str | Path]) -> list[Path]:

@@ -1,0 +1,266 @@
+"""The evaluation pipeline on a tiny (untrained) run and synthetic windows, through the report."""
+
+import dataclasses
+import json
+import math
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+import pytest
+
+from contactjax.config import Config, DataConfig, ModelConfig, ODEConfig, RenderConfig
+from contactjax.data.windows import Batch
+from contactjax.eval import evaluate as ev
+from contactjax.eval import report as rp
+
+H, K, HW = 4, 3, 16
+
+
+class _State(NamedTuple):
+    params: dict
+    opt_state: dict
+    step: jax.Array
+
+
+def _config(kind: str, seed: int) -> Config:
+    cfg = Config(
+        data=DataConfig(n_traj=4, n_frames=K - 1 + H + 1, K=K, H=H, batch_size=3, shard_traj=4,
+                        eval_traj=0),
+        render=RenderConfig(width=HW, height=HW, chunk=16),
+        model=ModelConfig(kind=kind, latent_dim=2, enc_channels=(4,), dec_channels=(4,),
+                          mlp_width=8, mlp_depth=1, classifier_width=8),
+        ode=ODEConfig(method="rk4", rk4_substeps=1, max_steps=64),
+    )
+    return cfg.replace(train=dataclasses.replace(cfg.train, seed=seed))
+
+
+def _windows(n: int, seed: int) -> ev.WindowSet:
+    rng = np.random.default_rng(seed)
+    frames = rng.random((n, K + H, HW, HW, 4)).astype(np.float32)
+    frames[..., 3] = 0.8 + 0.1 * frames[..., 3]
+    masks = {}
+    for s, off in (("m", 2), ("e", 9)):
+        m = np.zeros((n, H + 1, HW, HW), np.float32)
+        for i in range(n):
+            for t in range(H + 1):
+                x0 = off + (i + t) % 4
+                m[i, t, 3:8, x0:x0 + 5] = 1.0
+        masks[s] = m
+    masks["e"][0, 2] = 0.0  # an empty object mask
+    batch = Batch(frames=frames, mask_m=masks["m"], mask_e=masks["e"],
+                  flow_m=rng.normal(size=(n, H + 1, HW, HW, 2)).astype(np.float32),
+                  flow_e=rng.normal(size=(n, H + 1, HW, HW, 2)).astype(np.float32),
+                  contact=(rng.random((n, H + 1)) > 0.5).astype(np.float32),
+                  u=rng.uniform(-1, 1, (n, H, 5)).astype(np.float32), dt=np.float32(0.025))
+    targets = rng.normal(0, 0.05, (n, H + 1, 9)).astype(np.float32)
+    return ev.WindowSet(batch=batch, targets=targets, traj=np.arange(n), t0=np.zeros(n, int))
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory):
+    from contactjax.model.model import ModelSpec, init_params
+    from contactjax.train.checkpoint import save_checkpoint, write_config
+
+    root = tmp_path_factory.mktemp("runs")
+    out = []
+    for kind, seed in (("residual", 0), ("blackbox", 1), ("residual", 2)):
+        cfg = _config(kind, seed)
+        params = init_params(jax.random.key(seed), ModelSpec.from_config(cfg))
+        d = root / f"{kind}_{seed}"
+        write_config(d, cfg)
+        save_checkpoint(d, _State(params, {}, jnp.asarray(7)), cfg)
+        out.append((d, params))
+    return root, out
+
+
+ECFG = ev.EvalConfig(horizon_s=H * 0.025, n_traj=5, batch_size=3, fit_traj=4, fit_starts=1,
+                     baselines=("dmdc", "sindyc"))
+
+
+@pytest.fixture(scope="module")
+def results(runs):
+    root, dirs = runs
+    fit = _windows(6, 0)
+    splits = {"in_distribution": _windows(5, 1), "ood": _windows(5, 2)}
+    out = []
+    for d, _ in dirs:
+        run = ev.load_run(d)
+        out.append((run, ev.evaluate_run(run, ECFG, fit, splits)))
+    return out, splits
+
+
+def test_load_run_restores_parameters(runs):
+    _, dirs = runs
+    d, params = dirs[0]
+    run = ev.load_run(d)
+    assert run.kind == "residual" and run.seed == 0 and run.step == 7
+    same = jax.tree.map(lambda a, b: bool(np.array_equal(a, b)), run.params, params)
+    assert all(jax.tree.leaves(same))
+    assert jax.tree.structure(run.params) == jax.tree.structure(params)
+
+
+def test_metrics_against_an_independent_recomputation(results):
+    (run, res), _ = results[0][0], None
+    splits = results[1]
+    ws = splits["in_distribution"]
+    spec = run.spec
+    b = {k: jnp.asarray(v) for k, v in ws.batch._asdict().items()}
+    x = np.asarray(ev.encode_times(run.params, spec, b["frames"]))
+    x_hat, status = ev.model_rollout(run.params, spec, jnp.asarray(x[:, 0]), b["u"], b["dt"], 1,
+                                     False)
+    assert int(status) == 0
+    from contactjax.model.model import decode
+
+    dec = decode(run.params, spec, x_hat)
+    ph = res["splits"]["in_distribution"]["residual"]["per_horizon"]
+    err = np.sum((np.asarray(x_hat) - x) ** 2, axis=-1).mean(axis=0)
+    np.testing.assert_allclose(ph["latent_err"], err, rtol=1e-4, atol=1e-9)
+    assert ph["latent_err"][0] == 0.0
+    pred = np.asarray(dec["mask_e"]) > 0
+    gt = ws.batch.mask_e > 0
+    inter = (pred & gt).sum(axis=(-2, -1))
+    union = (pred | gt).sum(axis=(-2, -1))
+    iou = np.where(union > 0, inter / np.maximum(union, 1), 1.0).mean(axis=0)
+    np.testing.assert_allclose(ph["iou_e"], iou, rtol=1e-5)
+    # flow errors skip the empty object mask of window 0 at time 2
+    d = np.linalg.norm(np.asarray(dec["flow_e"]) - ws.batch.flow_e, axis=-1)
+    m = ws.batch.mask_e
+    epe = (d * m).sum(axis=(-2, -1)) / np.maximum(m.sum(axis=(-2, -1)), 1)
+    has = m.sum(axis=(-2, -1)) > 0
+    ref = (epe * has).sum(axis=0) / has.sum(axis=0)
+    np.testing.assert_allclose(ph["epe_e"], ref, rtol=1e-4)
+    sc = res["splits"]["in_distribution"]["residual"]["scalars"]
+    assert sc["n_windows"] == 5 and sc["diverged_fraction"] == 0.0
+    scale = np.mean(np.sum((x.reshape(-1, x.shape[-1]) - x.reshape(-1, x.shape[-1]).mean(0)) ** 2,
+                           axis=-1))
+    assert sc["latent_scale"] == pytest.approx(scale, rel=1e-4)
+    np.testing.assert_allclose(ph["latent_err_rel"], err / scale, rtol=1e-3, atol=1e-9)
+
+
+def test_variants_and_baselines_present(results):
+    res = [r for _, r in results[0]]
+    assert set(res[0]["splits"]) == {"in_distribution", "ood"}
+    assert set(res[0]["splits"]["ood"]) == {"residual", "residual (hard gate)",
+                                            "DMDc @ residual", "SINDYc @ residual"}
+    assert set(res[1]["splits"]["ood"]) == {"blackbox", "DMDc @ blackbox", "SINDYc @ blackbox"}
+    for r in res:
+        for split in r["splits"].values():
+            for var in split.values():
+                e0 = var["per_horizon"]["latent_err"][0]
+                # every rollout starts at x0; a baseline fitted to these random latents may
+                # diverge on every window, and then has no defined value at all
+                assert e0 == 0.0 or (math.isnan(e0) and var["scalars"]["diverged_fraction"] == 1)
+            assert split[r["kind"]]["scalars"]["diverged_fraction"] == 0.0
+    np.testing.assert_allclose(res[0]["horizons_s"], np.arange(H + 1) * 0.025, rtol=1e-6)
+
+
+def test_diverged_rollouts_are_excluded_and_counted(results):
+    run, _ = results[0][0]
+    ws = results[1]["in_distribution"]
+    b = {k: jnp.asarray(v) for k, v in ws.batch._asdict().items()}
+    t = jnp.asarray(ws.targets)
+    x = ev.encode_times(run.params, run.spec, b["frames"])
+    probe = ev.pr.fit_linear_probe(np.asarray(x).reshape(-1, 4), ws.targets.reshape(-1, 9))
+    x_bad = x.at[1, 3].set(jnp.inf)
+    s = ev.rollout_sums(run.params, run.spec, b, t, x, x_bad, probe, jnp.ones(5))
+    assert float(s["finite"]) == 4 and float(s["windows"]) == 5
+    np.testing.assert_allclose(s["latent_err"], 0.0)
+    assert float(s["latent_err/w"][0]) == 4
+    out = ev._finish_rollout({k: np.asarray(v) for k, v in s.items()}, 1.0)
+    assert out["scalars"]["diverged_fraction"] == pytest.approx(0.2)
+    none = ev.rollout_sums(run.params, run.spec, b, t, x, x_bad, probe, jnp.zeros(5))
+    out = ev._finish_rollout({k: np.asarray(v) for k, v in none.items()}, 1.0)
+    assert math.isnan(out["per_horizon"]["iou_e"][0])
+
+
+def test_report_builds_from_tiny_runs(results, tmp_path):
+    res = [r for _, r in results[0]]
+    vid = res[0].pop("_video")
+    frames = rp.rollout_frames(vid["rgb"], vid["gt"], vid["pred"])
+    v = rp.write_video(tmp_path / "videos" / "rollout_residual.gif", frames)
+    for r in res:
+        r.pop("_video", None)
+    paths = rp.write_report(tmp_path, res, meta={"test": "tiny"}, videos=[v])
+    data = json.loads(paths["json"].read_text())
+    agg = data["aggregate"]["splits"]["in_distribution"]
+    assert agg["residual"]["n_seeds"] == 2 and agg["blackbox"]["n_seeds"] == 1
+    vals = [r["splits"]["in_distribution"]["residual"]["per_horizon"]["iou_e"][H] for r in
+            (res[0], res[2])]
+    assert agg["residual"]["per_horizon"]["iou_e"]["mean"][H] == pytest.approx(np.mean(vals))
+    text = paths["report"].read_text()
+    assert "rollout_residual.gif" in text and "| residual (hard gate) |" in text
+
+
+def test_pose_targets_from_record_read_the_scene_joints():
+    from contactjax.config import SimConfig
+    from contactjax.sim.scene import build_scene
+
+    sim = SimConfig()
+    m = build_scene(sim).model
+    q = np.zeros((1, 2, m.nq), np.float32)
+    adr = m.jnt_qposadr[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, "object0")]
+    q[..., adr:adr + 3] = (0.1, -0.05, 0.02)
+    yaw = 0.4
+    q[..., adr + 3:adr + 7] = (math.cos(yaw / 2), 0, 0, math.sin(yaw / 2))
+    for i, name in enumerate(("x", "y", "z", "yaw", "finger")):
+        q[..., m.jnt_qposadr[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, name)]] = 0.1 * (i + 1)
+    y = ev.pose_targets_from_record({"qpos": q}, sim)
+    np.testing.assert_allclose(y[0, 0], [0.1, -0.05, math.cos(yaw), math.sin(yaw), 0.1, 0.2, 0.3,
+                                         0.4, 0.5], atol=1e-6)
+
+
+def test_make_windows_matches_the_data_stage_reader():
+    from contactjax.data.shards import windows_from_record
+
+    rng = np.random.default_rng(5)
+    n, t = 3, 12
+    rec = {"rgb": rng.integers(0, 255, (n, t, HW, HW, 3), dtype=np.uint8),
+           "depth": rng.random((n, t, HW, HW)).astype(np.float16),
+           "mask_m": (rng.random((n, t, HW, HW)) > 0.5).astype(np.uint8),
+           "mask_e": (rng.random((n, t, HW, HW)) > 0.5).astype(np.uint8),
+           "flow_m": rng.normal(size=(n, t, HW, HW, 2)).astype(np.float16),
+           "flow_e": rng.normal(size=(n, t, HW, HW, 2)).astype(np.float16),
+           "contact": (rng.random((n, t)) > 0.5).astype(np.uint8),
+           "visible": np.ones((n, t), np.uint8), "ctrl": rng.random((n, t, 5)).astype(np.float32),
+           "status": np.array([0, 2, 0], np.int32)}
+    cfg = _config("residual", 0)
+    cfg = cfg.replace(data=dataclasses.replace(cfg.data, stride=2, H=2, n_frames=t))
+    targets = rng.random((n, t, 9)).astype(np.float32)
+    ws = ev.make_windows(rec, cfg, 2, targets)
+    np.testing.assert_array_equal(ws.traj, [0, 0, 2, 2])  # trajectory 1 is flagged
+    np.testing.assert_array_equal(ws.t0, [4, 7, 4, 7])  # starts in [(K-1)S, T-1-HS] = [4, 7]
+    ref = windows_from_record(rec, ws.traj, ws.t0, cfg.data, cfg.render.channels, 0.025)
+    for f in ("frames", "mask_e", "flow_m", "u", "contact"):
+        np.testing.assert_allclose(getattr(ws.batch, f), getattr(ref, f), rtol=1e-6)
+    np.testing.assert_array_equal(ws.targets[1], targets[0, [7, 9, 11]])
+    with pytest.raises(ValueError, match="flagged"):
+        ev.make_windows(dict(rec, status=np.ones(n, np.int32)), cfg, 1, targets)
+
+
+def test_split_configs_and_ood():
+    cfg = _config("residual", 0)
+    e = ev.EvalConfig(horizon_s=2.0, starts_per_traj=1)
+    sc = ev.split_configs(cfg, e)
+    assert sc["in_distribution"].data.H == 80  # 2 s / 25 ms
+    assert sc["in_distribution"].data.n_frames == (K - 1 + 80) + 1
+    assert sc["ood"].sim.objects[0].friction_range == e.ood.friction_range
+    assert sc["ood"].render == cfg.render and sc["ood"].sim.timestep == cfg.sim.timestep
+    assert "ood" not in ev.split_configs(cfg, dataclasses.replace(e, ood=None))
+
+
+def test_errors(tmp_path):
+    with pytest.raises(ValueError, match="horizon_s"):
+        ev.EvalConfig(horizon_s=0.0)
+    with pytest.raises(ValueError, match="baselines"):
+        ev.EvalConfig(baselines=("koopman",))
+    with pytest.raises(ValueError, match="n_traj"):
+        ev.EvalConfig(n_traj=0)
+    with pytest.raises(ValueError, match="friction_range"):
+        ev.OODConfig(friction_range=(0.5, 0.1))
+    with pytest.raises(FileNotFoundError, match="no config.json"):
+        ev.expand_run_dirs([tmp_path])
+    with pytest.raises(FileNotFoundError, match="not a run directory"):
+        ev.load_run(tmp_path)
