@@ -137,7 +137,9 @@ def write_preview(rec: Mapping[str, np.ndarray], out_dir: str | Path, config: Co
         strip = np.concatenate(parts[:-1], axis=1)
         gif_frames.append(np.repeat(np.repeat(strip, scale, axis=0), scale, axis=1))
     gif = out_dir / "preview.gif"
-    iio.imwrite(gif, np.stack(gif_frames), duration=max(int(dt * 1000), 20), loop=0)
+    # At least 100 ms a frame (slower than real time for short frame intervals) so a person
+    # can follow it.
+    iio.imwrite(gif, np.stack(gif_frames), duration=max(round(dt * 1000), 100), loop=0)
     return {"png": str(png), "gif": str(gif), "trajectory": n}
 
 

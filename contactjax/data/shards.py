@@ -21,6 +21,7 @@ from collections.abc import Iterator, Mapping
 from pathlib import Path
 from typing import Any
 
+import jax
 import numpy as np
 
 from contactjax.config import Config, DataConfig, to_dict
@@ -320,7 +321,7 @@ class DiskDataset:
         return self._mixed(recs, shard, traj - shard * sh, t0)
 
     def batches(self, seed: int = 0, *, epochs: int | None = 1, shards_in_memory: int = 2,
-                drop_last: bool = True) -> Iterator[Batch]:
+                drop_last: bool = True, to_device: bool = False) -> Iterator[Batch]:
         """Shuffled numpy Batches of `config.data.batch_size` windows.
 
         Each epoch visits every valid window of the split's non-diverged trajectories once: the
@@ -332,6 +333,7 @@ class DiskDataset:
           epochs: passes over the data; None for endless.
           shards_in_memory: shards mixed in one shuffle buffer.
           drop_last: drop the final short batch of each buffer.
+          to_device: yield jax arrays on the default device (`jax.device_put`) instead of numpy.
         Raises:
           CorruptShardError: naming the file, if a shard fails verification.
           ValueError: if every trajectory of the split is flagged by the sim.
@@ -359,7 +361,8 @@ class DiskDataset:
                 stop = src.size - (src.size % B if drop_last else 0)
                 for b in range(0, stop, B):
                     sel = perm[b:b + B]
-                    yield self._mixed(recs, src[sel], tr[sel], t0[sel])
+                    b = self._mixed(recs, src[sel], tr[sel], t0[sel])
+                    yield jax.device_put(b) if to_device else b
 
     def _mixed(self, recs, src, tr, t0) -> Batch:
         """A Batch whose window b comes from record recs[src[b]], trajectory tr[b], start t0[b]."""

@@ -97,6 +97,9 @@ def test_reader_epoch_visits_each_valid_window_once(dataset):
     assert order2 != seen  # shuffled differently with another seed
     batches = list(ds.batches(seed=1, epochs=2))  # drop_last: full batches only
     assert all(b.u.shape[0] == cfg.data.batch_size for b in batches)
+    dev = next(iter(ds.batches(seed=1, to_device=True)))
+    assert isinstance(dev.frames, jax.Array)
+    np.testing.assert_array_equal(np.asarray(dev.frames), batches[0].frames)
     ev = shards.open_dataset(out, cfg, "eval")
     assert ev.n_traj == 1 and next(iter(ev.batches(drop_last=False))).u.shape[1] == 4
 
