@@ -143,13 +143,14 @@ def bench_mujoco(scene: Any, datas: list[Any], n_frames: int) -> list[dict[str, 
     return rows
 
 
-def bench_e2e(config: Any, scene: Any, n_traj: int, n_frames: int) -> dict[str, Any]:
+def bench_e2e(config: Any, scene: Any, n_traj: int, n_frames: int, chunk: int
+              ) -> dict[str, Any]:
     from contactjax.config import RenderConfig
     from contactjax.render.labels import make_render_scene, render_trajectories
     from contactjax.sim.rollout import simulate
 
     rs = make_render_scene(scene.model, scene.geoms, scene.camera_name,
-                           RenderConfig(width=W, height=H, chunk=min(n_traj * n_frames, 16384)))
+                           RenderConfig(width=W, height=H, chunk=min(n_traj * n_frames, chunk)))
 
     def run(seed: int) -> tuple[float, float]:
         t0 = time.perf_counter()
@@ -191,14 +192,15 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         r["x_mujoco_fast"] = r["frames_per_s"] / mj["fast"]
     rows += ours
     if not args.no_e2e:
-        rows.append(bench_e2e(config, scene, *size["e2e"]))
+        rows.append(bench_e2e(config, scene, *size["e2e"], args.chunk or size["chunk"]))
     notes = [
         f"size={size_name}; {H}x{W}; labelled frame = RGB + depth + 2 masks + 2 flows; "
         f"{N_STATES} distinct C-MuJoCo states cycled; MUJOCO_GL={os.environ.get('MUJOCO_GL')}",
         "mujoco rows: one thread, update_scene + 3 renders (rgb, depth, segmentation) per frame",
         "x_mujoco_*: contactjax frames/s over the mujoco row of that setting, same run",
         "rasterizer: every pixel tests every face (fused argmax over the face axis), so its cost "
-        "is ~ pixels x faces; faces = padded face count of the scene",
+        "is ~ pixels x faces; faces = padded face count of the scene; peak_mem_gb is the "
+        "process's device peak so far (GPU only)",
         PREDICTION,
     ]
     return C.report("render", rows, args.out, notes=notes,

@@ -11,13 +11,20 @@ perspective-correct barycentrics. Triangles that cross the camera plane or lie p
 image need no clipping: the sign test does it, and the near/far planes are the range
 1 / zfar <= S <= 1 / znear. The nearest triangle maximizes S.
 
-Why this layout (measured on a 2-core CPU, see benchmarks/bench_render.py and notes there): the
-scenes have a few hundred triangles, so the per-pixel test over all triangles is ~10 flops per
-(pixel, triangle) pair with no data-dependent control flow, an elementwise producer fused into a
-single argmax reduction over the triangle axis (minor axis, contiguous); a per-triangle
-bounding-box scatter would need atomics, variable-size boxes (the table covers the whole image)
-and a second pass for attributes. `RenderConfig.tri_block` bounds the live [pixels, triangles]
-block if XLA does not fuse.
+Why this layout: the scenes have ~100-300 triangles (the default pusher scene: 90 real faces,
+padded to 128), so testing every pixel against every face is ~15 flops per (pixel, face) pair
+with no data-dependent control flow: an elementwise producer fused into one argmax reduction
+over the face axis (the minor, contiguous axis), which vectorizes on CPU and maps to one
+row-reduction kernel on a GPU. A per-triangle bounding-box scatter would cut the pairs of the
+small faces, but it needs windows of a static size (the table's two faces span the frame, so
+two code paths), a scatter-max of a packed depth+id key (atomics, serial on CPU) and a second
+pass for the attributes; at ~128 faces the fused test is estimated to meet the GPU goal.
+Measured on the 2-core CPU (64x64, 128 faces, batch 64, CPU seconds, shared machine): the fused
+argmax 2.1 ms per frame; reading the winning key back out of the [pixels, faces] block (which
+makes XLA materialize it, 2 MB per frame) 4.3 ms; a packed int32 (depth bits | face id) max
+reduction was slower than the argmax; see benchmarks/bench_render.py for labelled frames/s.
+`RenderConfig.tri_block` bounds the live [pixels, faces] block (a lax.scan over face blocks)
+for scenes with many faces.
 """
 
 from __future__ import annotations
