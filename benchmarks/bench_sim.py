@@ -116,8 +116,6 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     sz = SIZES[size]
     dev = _device(args.device)
 
-    from mujoco import mjx
-
     from contactjax.config import SimConfig
     from contactjax.sim import rollout as ro
 
@@ -127,8 +125,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     rows: list[dict[str, Any]] = []
     nthread = C._cpu_count()
     with jax.default_device(dev):
-        scene, _, sampler, roll = ro._programs(cfg, n_frames)
-        mx = mjx.put_model(scene.model)
+        scene, _, sampler, roll, mx = ro._programs(cfg, n_frames)
         last = None
         for b in sz["batches"]:
             params = jax.block_until_ready(sampler(jax.random.split(jax.random.key(b), b)))

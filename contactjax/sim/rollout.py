@@ -518,7 +518,10 @@ def _rollout_one(mx: mjx.Model, p: TrajParams, st: _Static, root_ids: np.ndarray
 
 @functools.lru_cache(maxsize=8)
 def _programs(config, n_frames: int):
-    """(scene, static, jitted sampler, jitted rollout) for a config; shapes pick the program."""
+    """(scene, static, jitted sampler, jitted rollout, mjx model) for a config.
+
+    Cached per (config, n_frames); the batch size picks the compiled program inside each jit.
+    """
     scene = build_scene(config)
     st = _static(scene)
     root_ids = np.asarray(scene.model.body_rootid)
@@ -527,7 +530,7 @@ def _programs(config, n_frames: int):
     sampler = jax.jit(jax.vmap(lambda k: _sample_params(k, st, qpos_ref, size_ref, n_frames)))
     roll = jax.jit(jax.vmap(lambda mx, p: _rollout_one(mx, p, st, root_ids, n_frames),
                             in_axes=(None, 0)))
-    return scene, st, sampler, roll
+    return scene, st, sampler, roll, mjx.put_model(scene.model)
 
 
 def rollout(config, params: TrajParams, n_frames: int) -> Trajectories:
@@ -544,8 +547,7 @@ def rollout(config, params: TrajParams, n_frames: int) -> Trajectories:
     Returns:
       Trajectories [N, T].
     """
-    scene, st, _, roll = _programs(config, n_frames)
-    mx = mjx.put_model(scene.model)
+    _, st, _, roll, mx = _programs(config, n_frames)
     rec = roll(mx, params)
     time = jnp.arange(n_frames, dtype=jnp.float32) * st.frame_dt
     return Trajectories(time=time, **rec)
@@ -553,7 +555,7 @@ def rollout(config, params: TrajParams, n_frames: int) -> Trajectories:
 
 def sample_batch(key: PRNGKey, config, n_traj: int, n_frames: int) -> TrajParams:
     """`sample_params` for N trajectories, keys split from `key` (jitted, cached per config)."""
-    _, _, sampler, _ = _programs(config, n_frames)
+    sampler = _programs(config, n_frames)[2]
     return sampler(jax.random.split(key, n_traj))
 
 
