@@ -389,23 +389,33 @@ def Upsample2D(factor: int = 2) -> Layer:
 # ---------------------------------------------------------------------------- normalisation
 
 
-def _normalize(x: Array, axes: tuple[int, ...], eps: float) -> Array:
-    """(x - mean) / sqrt(var + eps) over `axes`, statistics in float32.
+def _normalize_affine(x: Array, groups: int, spatial: bool, scale: Array, bias: Array,
+                      eps: float) -> Array:
+    """Group-wise `(x - mean) / sqrt(var + eps) * scale + bias`, channels last.
+
+    Channels split into `groups`; statistics over each group's channels and, if `spatial`,
+    over all axes between batch and channels; computed in float32.
 
     One pass over x with the shifted-data formula (Chan, Golub & LeVeque 1983):
-    var = E[(x - k)^2] - E[x - k]^2 with k = the first element of each group, so the sum and
-    the sum of squares fuse into one read of x (GPU memory traffic) yet keep two-pass accuracy
-    when |mean| >> std. var does not depend on k, so k's gradient is exactly zero (stopped).
+    var = E[d^2] - E[d]^2 with d = x - k, k the first element of each group, so the sum and
+    sum of squares fuse into one read of x yet keep two-pass accuracy when |mean| >> std
+    (var does not depend on k, so k's gradient is exactly zero and is stopped). The affine
+    is folded into per-group coefficients, `y = d * a + (bias - E[d] * a)` with
+    `a = scale / sqrt(var + eps)`: one multiply-add per element, forward and backward.
     """
-    xf = x.astype(jnp.promote_types(x.dtype, jnp.float32))
-    k = xf
-    for a in axes:
-        k = lax.slice_in_dim(k, 0, 1, axis=a)
-    d = xf - lax.stop_gradient(k)
+    c = x.shape[-1]
+    xg = x.reshape(x.shape[:-1] + (groups, c // groups))
+    xg = xg.astype(jnp.promote_types(x.dtype, jnp.float32))
+    axes = (tuple(range(1, x.ndim - 1)) if spatial else ()) + (xg.ndim - 1,)
+    k = xg
+    for ax in axes:
+        k = lax.slice_in_dim(k, 0, 1, axis=ax)
+    d = xg - lax.stop_gradient(k)
     m1 = jnp.mean(d, axis=axes, keepdims=True)
-    m2 = jnp.mean(jnp.square(d), axis=axes, keepdims=True)
-    var = jnp.maximum(m2 - jnp.square(m1), 0.0)
-    return ((d - m1) * lax.rsqrt(var + eps)).astype(x.dtype)
+    var = jnp.maximum(jnp.mean(jnp.square(d), axis=axes, keepdims=True) - jnp.square(m1), 0.0)
+    a = lax.rsqrt(var + eps) * scale.reshape(groups, c // groups)
+    y = d * a + (bias.reshape(groups, c // groups) - m1 * a)
+    return y.reshape(x.shape).astype(x.dtype)
 
 
 def LayerNorm(*, eps: float = 1e-5, dtype: Any = jnp.float32) -> Layer:
@@ -423,7 +433,7 @@ def LayerNorm(*, eps: float = 1e-5, dtype: Any = jnp.float32) -> Layer:
         return shape, {"scale": jnp.ones((c,), dtype), "bias": jnp.zeros((c,), dtype)}
 
     def apply(params: PyTree, x: Array) -> Array:
-        return _normalize(x, (x.ndim - 1,), eps) * params["scale"] + params["bias"]
+        return _normalize_affine(x, 1, False, params["scale"], params["bias"], eps)
 
     return Layer(init, apply, "ln")
 
@@ -451,11 +461,7 @@ def GroupNorm(num_groups: int = 8, *, eps: float = 1e-5, dtype: Any = jnp.float3
         return shape, {"scale": jnp.ones((c,), dtype), "bias": jnp.zeros((c,), dtype)}
 
     def apply(params: PyTree, x: Array) -> Array:
-        c = x.shape[-1]
-        xg = x.reshape(x.shape[:-1] + (num_groups, c // num_groups))
-        axes = tuple(range(1, xg.ndim - 2)) + (xg.ndim - 1,)
-        y = _normalize(xg, axes, eps).reshape(x.shape)
-        return y * params["scale"] + params["bias"]
+        return _normalize_affine(x, num_groups, True, params["scale"], params["bias"], eps)
 
     return Layer(init, apply, "gn")
 
