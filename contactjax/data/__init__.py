@@ -6,6 +6,7 @@ On device: `make_pool` / `make_pools` (sim + render into a compact `Pool`), `sam
 """
 
 from contactjax.data.device import check_pool, make_pool, make_pools, split_keys
+from contactjax.data.generate import generate_dataset
 from contactjax.data.shards import (
     CorruptShardError,
     DiskDataset,
@@ -23,14 +24,6 @@ from contactjax.data.windows import (
     sample_indices,
     start_range,
 )
-
-
-def generate_dataset(*args, **kwargs):
-    """See `contactjax.data.generate.generate_dataset` (imported lazily: it pulls in tqdm)."""
-    from contactjax.data.generate import generate_dataset as _g
-
-    return _g(*args, **kwargs)
-
 
 __all__ = ["Batch", "CorruptShardError", "DiskDataset", "ManifestMismatchError", "Pool",
            "all_windows", "check_pool", "gather_windows", "generate_dataset", "make_pool",
