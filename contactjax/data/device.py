@@ -121,8 +121,12 @@ def _records(key: PRNGKey, config: Config, n_traj: int,
     else:
         # Eagerly: the compiled chunk program of `generate_dataset`, once per chunk, so a pool
         # is bitwise the dataset on disk; the arrays stay on the device.
-        parts = [make(keys[c], config, chunk) for c in range(n_chunks)]
-        rec = jax.tree.map(lambda *a: jnp.concatenate(a), *parts)
+        parts = [dict(make(keys[c], config, chunk)) for c in range(n_chunks)]
+        # Field by field, dropping each field's chunks once joined: the peak is the pool plus
+        # one field, not twice the pool.
+        last = n_traj - (n_chunks - 1) * chunk
+        return {k: jnp.concatenate([p.pop(k) if c < n_chunks - 1 else p.pop(k)[:last]
+                                    for c, p in enumerate(parts)]) for k in list(parts[0])}
     return jax.tree.map(lambda a: a[:n_traj], rec)
 
 
