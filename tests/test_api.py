@@ -157,18 +157,22 @@ def test_bad_inputs_raise_clear_errors(setup):
         jax.jit(cj.rollout)(model, x0, controls[:, :4], ts)
 
 
-def test_ode_failure_raises_outside_jit_and_is_status_inside():
-    cfg = _config()
-    cfg = cfg.replace(ode=ODEConfig(method="dopri5", max_steps=1))
-    model = cj.init_model(jax.random.PRNGKey(0), cfg)
-    x0 = jnp.ones((1, D))
-    u = jnp.ones((1, 5, 5))
-    ts = jnp.linspace(0.0, 5.0, 6)
+def test_ode_failure_raises_outside_jit_and_is_status_inside(setup):
+    # A vector field that returns inf: the solve fails with a non-finite state. (Same shapes
+    # and spec as the fixture, so the compiled programs of the other tests are reused.)
+    _, model, frames, controls, ts = setup
+    params = jax.tree_util.tree_map(lambda a: a, model.params)
+    out = params["dynamics"]["f_m"]["out"]
+    params["dynamics"]["f_m"]["out"] = {**out, "b": jnp.full_like(out["b"], jnp.inf)}
+    bad = cj.Model(params=params, spec=model.spec)
+    x0 = cj.encode(bad, frames)
+    with pytest.raises(cj.ODESolveError, match="latent ODE solve failed: .*status"):
+        cj.rollout(bad, x0, controls, ts)
     with pytest.raises(cj.ODESolveError, match="latent ODE solve failed"):
-        cj.rollout(model, x0, u, ts)
-    r = jax.jit(cj.rollout)(model, x0, u, ts)
+        cj.predict(bad, frames, controls, ts)
+    r = jax.jit(cj.predict)(bad, frames, controls, ts)
     assert int(r.status) != 0
-    assert np.any(np.isnan(np.asarray(r.x[:, -1])))
+    assert not np.all(np.isfinite(np.asarray(r.x[:, -1])))
 
 
 def test_save_load_round_trip_and_train_state_layout(setup, tmp_path):

@@ -74,7 +74,8 @@ def test_terms_match_a_per_time_numpy_reference(setup):
         np.testing.assert_allclose(float(terms[k]), np.mean(v), rtol=1e-4, err_msg=k)
     # rollout from x(t_0) over every frame interval; compare at frames S, 2S, ..., HS
     ts = np.arange(H * S + 1) * 0.05
-    ro = model_lib.rollout(params, SPEC, jnp.asarray(xs[:, 0]), batch.u, jnp.asarray(ts))
+    ro = jax.jit(model_lib.rollout, static_argnums=1)(params, SPEC, jnp.asarray(xs[:, 0]),
+                                                      batch.u, jnp.asarray(ts))
     x_hat = np.asarray(ro.x)[:, [S * i for i in range(1, H + 1)]]
     np.testing.assert_allclose(float(terms["dynamics"]), np.mean((x_hat - xs[:, 1:]) ** 2),
                                rtol=1e-4)
@@ -92,12 +93,14 @@ def test_terms_match_a_per_time_numpy_reference(setup):
 def test_rollout_target_modes_change_only_the_encoder_gradient(setup):
     params, batch = setup
 
-    def dyn_grad(cfg):
-        spec = dataclasses.replace(SPEC, model=cfg)
-        return jax.grad(lambda p: losses.loss_terms(p, spec, batch)["dynamics"])(params)
+    # adjoint "direct" (reverse mode through the scan) compiles fastest; the modes agree (tests/ode)
+    def dyn_grad(p, cfg):
+        spec = dataclasses.replace(SPEC, model=cfg, ode=dataclasses.replace(SPEC.ode,
+                                                                            adjoint="direct"))
+        return jax.grad(lambda p: losses.loss_terms(p, spec, batch)["dynamics"])(p)
 
-    g_grad = dyn_grad(SPEC.model)
-    g_stop = dyn_grad(dataclasses.replace(SPEC.model, rollout_target="stop"))
+    stop = dataclasses.replace(SPEC.model, rollout_target="stop")
+    g_grad, g_stop = jax.jit(lambda p: (dyn_grad(p, SPEC.model), dyn_grad(p, stop)))(params)
     enc = lambda g: np.asarray(g["autoencoder"]["encoder"]["out"]["w"])
     assert np.max(np.abs(enc(g_grad) - enc(g_stop))) > 1e-6
     assert np.max(np.abs(enc(g_stop))) > 0  # still through x(t_0)
