@@ -229,7 +229,8 @@ def _last(records: list[dict[str, Any]]) -> dict[str, Any]:
 
 
 def run(config: Config, out: str | Path, *, progress: bool = True,
-        stop: StopFlag | None = None, name: str | None = None) -> dict[str, Any]:
+        stop: StopFlag | None = None, name: str | None = None,
+        pools: tuple[Any, Any] | None = None) -> dict[str, Any]:
     """Generates data, trains both models, evaluates them, writes report.md/png + summary.json.
 
     Args:
@@ -238,6 +239,7 @@ def run(config: Config, out: str | Path, *, progress: bool = True,
       progress: tqdm bars.
       stop: a StopFlag (SIGINT/SIGTERM are routed to it while training).
       name: the report's title (default: out's name).
+      pools: (train_pool, eval_pool) to use instead of simulating them (`trainer.make_pools`).
 
     Returns:
       the summary dict ({"status": "finished" | "interrupted", "message", "report", ...}).
@@ -250,7 +252,7 @@ def run(config: Config, out: str | Path, *, progress: bool = True,
     stop = stop if stop is not None else StopFlag()
     timings: dict[str, float] = {}
     t0 = time.perf_counter()
-    pools = trainer.make_pools(config)
+    pools = trainer.make_pools(config) if pools is None else pools
     jax.block_until_ready(pools)
     timings["generate (simulate + render on device)"] = time.perf_counter() - t0
     models: dict[str, dict[str, Any]] = {}

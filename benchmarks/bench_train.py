@@ -1,0 +1,176 @@
+"""Training throughput: windows/s, step time and compile time of the fused train call.
+
+Rows (one per model kind, plus a vmapped sweep): the jitted `lax.scan` of `steps_per_call`
+train steps that `contactjax.train` runs (encode K frames at every window time, decode masks and
+flows, contact classifier, latent ODE rollout with adjoint gradients, AdamW), on a synthetic
+on-device pool with the preset's shapes (moving squares rendered in jnp: the throughput depends
+on the shapes and on the ODE's step count, not on the pixels; MuJoCo is not needed).
+
+Columns: trace_s and compile_s (lower / compile, apart), step_ms (median over timed calls, per
+step), windows_per_s (runs x batch / step time), ode_steps (the latent solver's attempted steps
+per rollout in the timed calls: it grows as the dynamics are learnt, so later training is
+slower), train_min (projected wall time of TrainConfig.steps: compile + steps x step time).
+
+    python benchmarks/bench_train.py [--size small|full] [--out FILE] [--device auto|cpu|gpu]
+        [--steps-per-call N] [--repeats N] [--batch-size B] [--H H] [--sweep-runs R]
+
+small = the quick preset (CPU); full = the paper preset (one GPU).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import statistics
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+if __package__ in (None, ""):  # run as a script: make the repository root importable
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from benchmarks import _common as C
+
+COLUMNS = ["model", "runs", "batch", "K", "H", "hw", "steps_per_call", "trace_s", "compile_s",
+           "step_ms", "windows_per_s", "ode_steps", "steps", "train_min"]
+DEFAULTS = {"small": dict(preset="quick", steps_per_call=5, repeats=3, sweep_runs=2),
+            "full": dict(preset="paper", steps_per_call=20, repeats=3, sweep_runs=0)}
+
+
+def synthetic_pool(key: Any, n_traj: int, config: Any) -> Any:
+    """A Pool of moving squares with the config's shapes, made on the default device.
+
+    The pusher square moves with ctrl[:2] (px per frame), the object square glides; masks,
+    flows (px per frame), contact (squares overlap), RGB-D frames are mutually consistent.
+    """
+    import jax
+    import jax.numpy as jnp
+
+    from contactjax.data.shards import pool_from_record
+
+    T, hw = config.data.n_frames, config.render.height
+    k1, k2, k3, k4 = jax.random.split(key, 4)
+    ctrl = jnp.clip(jax.random.uniform(k1, (n_traj, 1, 5), minval=-1, maxval=1)
+                    + 0.1 * jax.random.normal(k2, (n_traj, T, 5)), -1, 1)
+    start = jax.random.uniform(k3, (n_traj, 2, 2), minval=0.2 * hw, maxval=0.8 * hw)
+    vel_e = jax.random.uniform(k4, (n_traj, 1, 2), minval=-0.5, maxval=0.5)
+    steps = jnp.arange(T, dtype=jnp.float32)[None, :, None]
+    lo, hi = 3.0, hw - 4.0
+    pm = jnp.clip(start[:, None, 0] + jnp.cumsum(ctrl[..., :2], axis=1) - ctrl[:, :1, :2],
+                  lo, hi)
+    pe = jnp.clip(start[:, None, 1] + steps * vel_e, lo, hi)
+    yy, xx = jnp.mgrid[0:hw, 0:hw]
+
+    def square(p):
+        return ((jnp.abs(xx - p[..., 0, None, None]) <= 2.5)
+                & (jnp.abs(yy - p[..., 1, None, None]) <= 2.5)).astype(jnp.uint8)
+
+    mask_m, mask_e = square(pm), square(pe)
+    vm = jnp.diff(pm, axis=1, append=pm[:, -1:])
+    ve = jnp.diff(pe, axis=1, append=pe[:, -1:])
+    flow = lambda m, v: (m[..., None] * v[:, :, None, None, :]).astype(jnp.float16)
+    rgb = jnp.full((n_traj, T, hw, hw, 3), 90, jnp.uint8)
+    rgb = jnp.where(mask_e[..., None] > 0, jnp.array([40, 60, 220], jnp.uint8), rgb)
+    rgb = jnp.where(mask_m[..., None] > 0, jnp.array([220, 50, 40], jnp.uint8), rgb)
+    rec = {"rgb": rgb, "depth": jnp.where((mask_m | mask_e) > 0, 0.7, 0.8).astype(jnp.float16),
+           "mask_m": mask_m, "mask_e": mask_e, "flow_m": flow(mask_m, vm),
+           "flow_e": flow(mask_e, ve),
+           "contact": (jnp.max(jnp.abs(pm - pe), axis=-1) < 5.0).astype(jnp.uint8),
+           "ctrl": ctrl.astype(jnp.float32), "status": jnp.zeros((n_traj,), jnp.int32),
+           "visible": jnp.ones((n_traj, T), jnp.uint8)}
+    return pool_from_record(rec, config.render.channels, config.sim.frame_dt)
+
+
+def measure(config: Any, kind: str, steps_per_call: int, repeats: int, runs: int = 1,
+            n_traj: int = 64) -> dict[str, Any]:
+    """Compile and time the fused train call of `config` with the model `kind`."""
+    import jax
+    import jax.numpy as jnp
+
+    from contactjax.train import engine, trainer
+
+    cfg = config.replace(model=dataclasses.replace(config.model, kind=kind))
+    pool = jax.block_until_ready(synthetic_pool(jax.random.PRNGKey(7), n_traj, cfg))
+    task = trainer.model_task(cfg)
+    opt = trainer.make_optimizer(cfg.train)
+    sweep = runs > 1
+    cfgs = [cfg.replace(train=dataclasses.replace(cfg.train, lr=cfg.train.lr * 0.5 ** i,
+                                                  seed=i)) for i in range(runs)]
+    state = trainer.fresh_state(task, opt, cfgs, sweep)
+    call = engine.make_call(task, opt, steps_per_call)
+    if sweep:
+        call = jax.vmap(call, in_axes=(0, None, None, None))
+    total = jnp.asarray(cfg.train.steps, jnp.int32)
+    jitted = jax.jit(call, donate_argnums=(0,))
+    t0 = time.perf_counter()
+    lowered = jitted.lower(state, pool, None, total)
+    trace_s = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    compiled = lowered.compile()
+    compile_s = time.perf_counter() - t0
+    state, m = compiled(state, pool, None, total)  # warm-up call
+    C.block(m)
+    times, ode = [], []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        state, m = compiled(state, pool, None, total)
+        m = jax.device_get(m)
+        times.append(time.perf_counter() - t0)
+        ode.append(float(jax.numpy.mean(m["ode_steps"])))
+    step_s = statistics.median(times) / steps_per_call
+    d = cfg.data
+    return {"model": kind, "runs": runs, "batch": d.batch_size, "K": d.K, "H": d.H,
+            "hw": cfg.render.height, "steps_per_call": steps_per_call, "trace_s": trace_s,
+            "compile_s": compile_s, "step_ms": 1e3 * step_s,
+            "windows_per_s": runs * d.batch_size / step_s, "ode_steps": statistics.median(ode),
+            "steps": cfg.train.steps,
+            "train_min": (trace_s + compile_s + cfg.train.steps * step_s) / 60.0,
+            "peak_mem_gb": (C.peak_memory_bytes() or 0) / 2**30 or None}
+
+
+def main(argv: list[str] | None = None) -> dict[str, Any]:
+    p = C.parser(__doc__.splitlines()[0])
+    p.add_argument("--device", choices=("auto", "cpu", "gpu"), default="auto")
+    p.add_argument("--steps-per-call", type=int, default=None)
+    p.add_argument("--repeats", type=int, default=None)
+    p.add_argument("--batch-size", type=int, default=None, help="override DataConfig.batch_size")
+    p.add_argument("--H", type=int, default=None, help="override DataConfig.H")
+    p.add_argument("--sweep-runs", type=int, default=None,
+                   help="also time a vmapped sweep of this many residual runs (0: none)")
+    p.add_argument("--models", default="residual,blackbox")
+    args = p.parse_args(argv)
+    import jax
+
+    if args.device != "auto":
+        jax.config.update("jax_platforms", args.device if args.device == "cpu" else "cuda")
+    from contactjax.config import preset
+
+    size = C.resolve_size(args.size)
+    dflt = DEFAULTS[size]
+    cfg = preset(dflt["preset"])
+    data_changes = {k: v for k, v in (("batch_size", args.batch_size), ("H", args.H))
+                    if v is not None}
+    if data_changes:
+        data = dataclasses.replace(cfg.data, **data_changes)
+        need = (data.K - 1 + data.H) * data.stride + 1
+        cfg = cfg.replace(data=dataclasses.replace(data, n_frames=max(data.n_frames, need)))
+    spc = args.steps_per_call or dflt["steps_per_call"]
+    repeats = args.repeats or dflt["repeats"]
+    sweep_runs = dflt["sweep_runs"] if args.sweep_runs is None else args.sweep_runs
+    rows = []
+    for kind in args.models.split(","):
+        rows.append(measure(cfg, kind, spc, repeats))
+        print(C.table(rows[-1:], COLUMNS), flush=True)
+    if sweep_runs > 1:
+        rows.append(measure(cfg, "residual", spc, repeats, runs=sweep_runs))
+        print(C.table(rows[-1:], COLUMNS), flush=True)
+    return C.report(f"train: fused train calls ({dflt['preset']} preset shapes)", rows,
+                    args.out, columns=COLUMNS + ["peak_mem_gb"], notes=[
+                        "synthetic pool with the preset's shapes; step_ms = median call / "
+                        "steps_per_call; train_min = trace + compile + steps x step time",
+                        "ode_steps grows as the latent dynamics are learnt: a trained model's "
+                        "steps are slower than these (fresh-init) ones"])
+
+
+if __name__ == "__main__":
+    main()
