@@ -135,41 +135,79 @@ def shard_name(split: str, index: int) -> str:
     return f"{split}_{index:05d}.npz"
 
 
+def _check_fields(record: Mapping[str, Any]) -> None:
+    missing = set(RECORD_DTYPES) - set(record)
+    unknown = set(record) - set(RECORD_DTYPES)
+    if missing or unknown:
+        raise ValueError(f"record: missing fields {sorted(missing)}, unknown fields "
+                         f"{sorted(unknown)}; expected {sorted(RECORD_DTYPES)}")
+
+
+def _write_npz(f: Any, record: Mapping[str, np.ndarray]) -> None:
+    # Like np.savez, but with a fixed timestamp so that equal data give equal bytes (and
+    # checksums) whenever the shard is written.
+    with zipfile.ZipFile(f, "w", zipfile.ZIP_STORED, allowZip64=True) as z:
+        for k in sorted(RECORD_DTYPES):
+            arr = np.ascontiguousarray(np.asarray(record[k]).astype(RECORD_DTYPES[k],
+                                                                     copy=False))
+            info = zipfile.ZipInfo(f"{k}.npy", date_time=(1980, 1, 1, 0, 0, 0))
+            with z.open(info, "w", force_zip64=True) as g:
+                np.lib.format.write_array(g, arr, allow_pickle=False)
+
+
 def encode_shard(record: Mapping[str, np.ndarray]) -> bytes:
     """The .npz bytes of a trajectory record, fields cast to their stored dtypes.
 
     Raises:
       ValueError: if a field is missing or unknown.
     """
-    missing = set(RECORD_DTYPES) - set(record)
-    unknown = set(record) - set(RECORD_DTYPES)
-    if missing or unknown:
-        raise ValueError(f"record: missing fields {sorted(missing)}, unknown fields "
-                         f"{sorted(unknown)}; expected {sorted(RECORD_DTYPES)}")
+    _check_fields(record)
     buf = io.BytesIO()
-    # Like np.savez, but with a fixed timestamp so that equal data give equal bytes (and
-    # checksums) whenever the shard is written.
-    with zipfile.ZipFile(buf, "w", zipfile.ZIP_STORED, allowZip64=True) as z:
-        for k in sorted(RECORD_DTYPES):
-            arr = np.ascontiguousarray(np.asarray(record[k]).astype(RECORD_DTYPES[k],
-                                                                     copy=False))
-            info = zipfile.ZipInfo(f"{k}.npy", date_time=(1980, 1, 1, 0, 0, 0))
-            with z.open(info, "w", force_zip64=True) as f:
-                np.lib.format.write_array(f, arr, allow_pickle=False)
+    _write_npz(buf, record)
     return buf.getvalue()
 
 
+def _sha256_file(path: Path) -> tuple[str, int]:
+    h = hashlib.sha256()
+    n = 0
+    with open(path, "rb") as f:
+        while block := f.read(1 << 24):
+            h.update(block)
+            n += len(block)
+    return h.hexdigest(), n
+
+
 def write_shard(path: Path, record: Mapping[str, np.ndarray]) -> dict[str, Any]:
-    """Writes one shard atomically; returns its manifest entry (file, bytes, sha256, n_traj)."""
-    payload = encode_shard(record)
-    atomic_write_bytes(path, payload)
-    return {"file": Path(path).name, "bytes": len(payload),
-            "sha256": hashlib.sha256(payload).hexdigest(),
+    """Writes one shard atomically: a temporary file, fsync, rename, fsync of the directory.
+
+    The checksum is computed from the bytes read back from the temporary file, so it describes
+    what is on disk. Streams to the file (no in-memory copy of the shard).
+
+    Returns:
+      its manifest entry {"file", "bytes", "sha256", "n_traj"}.
+    Raises:
+      ValueError: if a field is missing or unknown.
+    """
+    _check_fields(record)
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    try:
+        with open(tmp, "wb") as f:
+            _write_npz(f, record)
+            f.flush()
+            os.fsync(f.fileno())
+        digest, nbytes = _sha256_file(tmp)
+        os.replace(tmp, path)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+    _fsync_dir(path.parent)
+    return {"file": path.name, "bytes": nbytes, "sha256": digest,
             "n_traj": int(np.asarray(record["status"]).shape[0])}
 
 
 def read_shard(path: Path, entry: Mapping[str, Any]) -> dict[str, np.ndarray]:
-    """Reads and verifies one shard against its manifest entry.
+    """Reads and verifies one shard against its manifest entry (size, then sha256).
 
     Raises:
       CorruptShardError: naming the file, if it is missing, has the wrong size or checksum,
@@ -177,18 +215,18 @@ def read_shard(path: Path, entry: Mapping[str, Any]) -> dict[str, np.ndarray]:
     """
     path = Path(path)
     try:
-        payload = path.read_bytes()
+        size = path.stat().st_size
+        if size != entry["bytes"]:
+            raise CorruptShardError(f"shard {path}: {size} bytes but the manifest records "
+                                    f"{entry['bytes']} (truncated or overwritten)")
+        digest, _ = _sha256_file(path)
     except OSError as e:
         raise CorruptShardError(f"shard {path}: cannot be read ({e})") from e
-    if len(payload) != entry["bytes"]:
-        raise CorruptShardError(f"shard {path}: {len(payload)} bytes but the manifest records "
-                                f"{entry['bytes']} (truncated or overwritten)")
-    digest = hashlib.sha256(payload).hexdigest()
     if digest != entry["sha256"]:
         raise CorruptShardError(f"shard {path}: sha256 {digest} does not match the manifest's "
                                 f"{entry['sha256']} (corrupted)")
     try:
-        with np.load(io.BytesIO(payload), allow_pickle=False) as z:
+        with np.load(path, allow_pickle=False) as z:
             rec = {k: z[k] for k in z.files}
     except (zipfile.BadZipFile, ValueError, OSError, KeyError) as e:
         raise CorruptShardError(f"shard {path}: cannot be decoded ({e})") from e

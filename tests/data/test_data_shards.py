@@ -56,6 +56,8 @@ def test_shards_round_trip_exactly(dataset, fake_chunk):
         w = np.asarray(want[k])[:1]  # the last shard holds trajectory 4 only
         assert v.dtype == np.dtype(shards.RECORD_DTYPES[k]) and v.shape == w.shape, k
         np.testing.assert_array_equal(v, w, err_msg=k)
+    # Deterministic bytes: re-encoding the same data gives the file (and its checksum) again.
+    assert shards.encode_shard(got) == (out / "train_00002.npz").read_bytes()
 
 
 def test_device_and_disk_give_identical_batches(dataset):
