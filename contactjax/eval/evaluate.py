@@ -670,7 +670,8 @@ def evaluate_runs(run_dirs: Sequence[str | Path], ecfg: EvalConfig, out_dir: str
         if vid is None or res["kind"] in seen:
             continue
         seen.add(res["kind"])
-        frames = rp.rollout_frames(vid["rgb"], vid["gt"], vid["pred"], scale=2)
+        frames = rp.rollout_frames(vid["rgb"], vid["gt"], vid["pred"], scale=3,
+                                   times_s=res["horizons_s"])
         videos.append(rp.write_video(out / "videos" / f"rollout_{res['kind']}.gif", frames))
     for res in results:
         res.pop("_video", None)

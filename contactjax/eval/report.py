@@ -387,7 +387,7 @@ def _gray(mask: np.ndarray) -> np.ndarray:
 
 
 def rollout_frames(rgb: np.ndarray, gt: Mapping[str, np.ndarray], pred: Mapping[str, np.ndarray],
-                   *, scale: int = 2) -> np.ndarray:
+                   *, scale: int = 2, times_s: Sequence[float] | None = None) -> np.ndarray:
     """Video frames comparing ground truth (top row) and a decoded rollout (bottom row).
 
     Args:
@@ -395,6 +395,7 @@ def rollout_frames(rgb: np.ndarray, gt: Mapping[str, np.ndarray], pred: Mapping[
       gt, pred: {"mask_m", "mask_e": [T, Hh, Wh] in [0, 1] (pred: probabilities),
         "flow_m", "flow_e": [T, Hh, Wh, 2] px per window interval}.
       scale: nearest-neighbour upscaling for legibility.
+      times_s: [T] seconds after t_0, written on each frame with the row labels (None: no text).
 
     Returns:
       [T, 2 Hh scale, 5 Wh scale, 3] uint8; the bottom-left panel repeats the image at t_0
@@ -413,8 +414,23 @@ def rollout_frames(rgb: np.ndarray, gt: Mapping[str, np.ndarray], pred: Mapping[
                       flow_to_rgb(src["flow_m"][t], top), flow_to_rgb(src["flow_e"][t], top)]
             rows.append(np.concatenate(panels, axis=1))
         frame = np.concatenate(rows, axis=0)
-        out.append(np.repeat(np.repeat(frame, scale, axis=0), scale, axis=1))
+        frame = np.repeat(np.repeat(frame, scale, axis=0), scale, axis=1)
+        if times_s is not None:
+            frame = _label(frame, ("truth", f"rollout t={times_s[t]:.2f}s"))
+        out.append(frame)
     return np.stack(out)
+
+
+def _label(frame: np.ndarray, labels: Sequence[str]) -> np.ndarray:
+    """Writes one label at the top left of each horizontal half of the frame (PIL's font)."""
+    from PIL import Image, ImageDraw
+
+    img = Image.fromarray(frame)
+    draw = ImageDraw.Draw(img)
+    h = frame.shape[0] // len(labels)
+    for i, text in enumerate(labels):
+        draw.text((2, i * h + 1), text, fill=(255, 255, 0))
+    return np.asarray(img)
 
 
 def write_video(path: str | Path, frames: np.ndarray, fps: float = 10.0) -> Path:

@@ -70,7 +70,8 @@ def test_write_report_files(tmp_path):
     rng = np.random.default_rng(0)
     gt = {"mask_m": rng.random((t, hh, ww)) > 0.5, "mask_e": rng.random((t, hh, ww)) > 0.5,
           "flow_m": rng.normal(size=(t, hh, ww, 2)), "flow_e": rng.normal(size=(t, hh, ww, 2))}
-    frames = R.rollout_frames(rng.random((t, hh, ww, 3)), gt, gt, scale=2)
+    frames = R.rollout_frames(rng.random((t, hh, ww, 3)), gt, gt, scale=2,
+                              times_s=[0.0, 0.1, 0.2, 0.3])
     assert frames.shape == (t, 2 * hh * 2, 5 * ww * 2, 3) and frames.dtype == np.uint8
     vid = R.write_video(tmp_path / "videos" / "residual.gif", frames)
     assert iio.imread(vid, index=None).shape[0] == t
