@@ -318,13 +318,15 @@ def ConvTranspose2D(out_channels: int, kernel_size: int | Sequence[int] = 4, *,
                     b_init: Initializer = zeros, dtype: Any = jnp.float32) -> Layer:
     """Transposed 2-D convolution (upsampling), the exact adjoint of a strided `Conv2D`.
 
-    With kernel `w: [kh, kw, C_in, C_out]` (HWIO over this layer's own input and output), this
-    layer is the adjoint (transpose) of `Conv2D(C_in, stride, padding)` with kernel
-    `w.swapaxes(2, 3)` acting on images of the output size `[B, H', W', C_out]`:
-    `<Conv2D(x), y> = <x, ConvTranspose2D(y)>` (bias aside). Output size per axis:
-    "SAME": `H' = H * s`; otherwise `H' = (H - 1) * s + kh - pad_lo - pad_hi` (PyTorch's
-    ConvTranspose2d with output_padding=0). Computed as one stride-1 convolution of the
-    `s`-dilated input with the spatially flipped kernel (Dumoulin & Visin 2016, sec. 4).
+    Computed as one stride-1 convolution of the `s`-dilated input with kernel
+    `w: [kh, kw, C_in, C_out]` (HWIO over this layer's own input and output; Dumoulin &
+    Visin 2016, sec. 4), as `lax.conv_transpose` and flax's ConvTranspose do. This layer is the
+    adjoint (transpose) of `Conv2D(C_in, stride, padding)` with kernel
+    `w[::-1, ::-1].swapaxes(2, 3)` acting on images of the output size `[B, H', W', C_out]`:
+    `<Conv2D(x), y> = <x, ConvTranspose2D(y)>` (bias aside). Equivalently
+    `y[s m + u - lo] += x[m] @ w[kh - 1 - u]` (PyTorch's ConvTranspose2d with a flipped kernel).
+    Output size per axis: "SAME": `H' = H * s`; otherwise
+    `H' = (H - 1) * s + kh - pad_lo - pad_hi` (PyTorch's output_padding=0).
 
     Params: `{"w": [kh, kw, C_in, out_channels], "b": [out_channels]}`.
     Shapes: `x: [B, H, W, C_in] -> y: [B, H', W', out_channels]`.
@@ -354,13 +356,14 @@ def ConvTranspose2D(out_channels: int, kernel_size: int | Sequence[int] = 4, *,
 
     def apply(params: PyTree, x: Array) -> Array:
         out_hw, pads = _transpose_geometry((x.shape[1], x.shape[2]), k, s, padding)
-        # Adjoint of y[m] = sum_i x[m s + i - lo] w[i]: dilate by s, pad (k-1-lo, k-1-hi+r),
-        # correlate with the flipped kernel; r is the remainder the forward conv dropped.
+        # Adjoint of y[m] = sum_i x[m s + i - lo] v[i] with v = flip(w): dilate by s, pad
+        # (k-1-lo, k-1-hi+r), correlate with w; r is the remainder the forward conv dropped.
+        # No explicit flip keeps the HLO identical to lax.conv_transpose's (fewer reverses).
         tpads = []
         for n_out, kk, ss, (lo, hi) in zip(out_hw, k, s, pads, strict=True):
             r = (n_out + lo + hi - kk) % ss
             tpads.append((kk - 1 - lo, kk - 1 - hi + r))
-        y = lax.conv_general_dilated(x, params["w"][::-1, ::-1], window_strides=(1, 1),
+        y = lax.conv_general_dilated(x, params["w"], window_strides=(1, 1),
                                      padding=tpads, lhs_dilation=s, dimension_numbers=_NHWC)
         return y + params["b"] if use_bias else y
 

@@ -61,8 +61,8 @@ def ref_conv(x, w, s, padding):
 
 def ref_conv_transpose(x, w, s, padding):
     """Direct float64 transposed convolution by scattering each input pixel (PyTorch's
-    definition, output_padding 0; "SAME" gives H * s)."""
-    x, w = np.asarray(x, np.float64), np.asarray(w, np.float64)
+    definition with the spatially flipped kernel, output_padding 0; "SAME" gives H * s)."""
+    x, w = np.asarray(x, np.float64), np.asarray(w, np.float64)[::-1, ::-1]
     b, h, wd, _ = x.shape
     kh, kw, _, o = w.shape
     if padding == "SAME":
@@ -144,7 +144,7 @@ def test_conv_transpose2d_matches_float64_reference(case):
     (8, 2, 3, (4, 4), (2, 2), 1),
 ])
 def test_conv_transpose_is_adjoint_of_conv(case):
-    """<conv_W(x), y> = <x, convT_{W^T}(y)> to float64 rounding."""
+    """<conv_W(x), y> = <x, convT_V(y)>, V = W flipped with I/O swapped, to float64 rounding."""
     n, cx, cy, k, s, pad = case
     conv = L.Conv2D(cy, k, stride=s, padding=pad, use_bias=False)
     (_, ho, wo, _), _ = abstract_init(conv, (2, n, n, cx))
@@ -156,7 +156,7 @@ def test_conv_transpose_is_adjoint_of_conv(case):
         x = jnp.asarray(RNG.normal(size=(2, n, n, cx)))
         y = jnp.asarray(RNG.normal(size=(2, ho, wo, cy)))
         lhs = float(jnp.vdot(conv.apply({"w": w}, x), y))
-        rhs = float(jnp.vdot(x, convt.apply({"w": w.swapaxes(2, 3)}, y)))
+        rhs = float(jnp.vdot(x, convt.apply({"w": w[::-1, ::-1].swapaxes(2, 3)}, y)))
     assert abs(lhs - rhs) <= 1e-10 * max(1.0, abs(lhs))
 
 
