@@ -50,6 +50,21 @@ def make_task(nan_above: float | None = None) -> Task:
     return Task(init, terms, sample, B, TERMS)
 
 
+def host_stream(data):
+    """`stream(step)` for host-streamed training: batch s is drawn with numpy seed s."""
+    import numpy as np
+
+    x, y = np.asarray(data["x"]), np.asarray(data["y"])
+
+    def stream(step):
+        while True:
+            i = np.random.default_rng(step).integers(0, x.shape[0], B)
+            yield {"x": x[i], "y": y[i]}
+            step += 1
+
+    return stream
+
+
 def config(**train) -> Config:
     base = dict(steps=60, lr=0.1, warmup_steps=5, steps_per_call=10, eval_every=30,
                 checkpoint_every=10, seed=0)

@@ -12,11 +12,11 @@ from pathlib import Path
 import jax
 import numpy as np
 import pytest
-from _train_helpers import config, eval_data, make_data, make_task
+from _train_helpers import config, eval_data, host_stream, make_data, make_task
 
 from contactjax.nn import serialize
 from contactjax.train import checkpoint as ckpt
-from contactjax.train.engine import StopFlag, read_metrics
+from contactjax.train.engine import StopFlag, Task, read_metrics
 from contactjax.train.trainer import TrainingDiverged, raise_if_diverged, train_task
 
 HERE = Path(__file__).parent
@@ -98,6 +98,32 @@ def test_resume_after_a_crash_is_bitwise_equal(tmp_path, task, data, uninterrupt
         np.testing.assert_array_equal(a, b)
     # metrics.jsonl reads as one run: the lines past the checkpoint were dropped on resume.
     assert [r["step"] for r in read_metrics(tmp_path / "metrics.jsonl")] == list(range(10, 70, 10))
+
+
+def test_host_streamed_batches_train_and_resume_bitwise(tmp_path, data):
+    task = make_task()
+    streamed = Task(task.init_params, task.loss_terms, None, task.batch_size, task.term_names)
+    cfg = config(steps=45, checkpoint_every=10)  # the last call is partial (5 of 10 steps)
+    full, res = train_task(streamed, [cfg], [tmp_path / "full"], stream=host_stream(data),
+                           progress=False)
+    assert res[0].status == "finished" and res[0].step == 45
+    recs = read_metrics(tmp_path / "full" / "metrics.jsonl")
+    assert recs[0]["mask_m"] > 5 * recs[-1]["mask_m"]
+
+    def crash(rec):
+        if rec["step"] == 30:
+            raise _Crash
+
+    with pytest.raises(_Crash):
+        train_task(streamed, [cfg], [tmp_path / "part"], stream=host_stream(data),
+                   progress=False, callback=crash)
+    resumed, _ = train_task(streamed, [cfg], [tmp_path / "part"], stream=host_stream(data),
+                            progress=False)
+    for a, b in zip(_leaves(jax.device_get(resumed)), _leaves(jax.device_get(full)),
+                    strict=True):
+        np.testing.assert_array_equal(a, b)
+    with pytest.raises(ValueError, match="batches must be streamed"):
+        train_task(streamed, [cfg], [tmp_path / "none"], progress=False)
 
 
 def test_stop_flag_checkpoints_and_resume_matches(tmp_path, task, data, uninterrupted):
