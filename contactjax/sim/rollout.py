@@ -434,6 +434,29 @@ def mj_model_for(scene: Scene, params: TrajParams, index: int | None = None) -> 
 # ---------------------------------------------------------------------------- the rollout
 
 
+def contact_label(force_residual: Array, touch: Array, rule: str, contact_threshold: float,
+                  touch_threshold: float) -> Array:
+    """The contact label c of one or many frames.
+
+    Args:
+      force_residual: [..., 3] finger contact force estimate F_c = m (a_c - g) - F_sensor (N).
+      touch: [...] fingertip touch-sensor reading (N).
+      rule: "force" (|F_c| > contact_threshold, the proposal's F/T rule) or "touch"
+        (touch > touch_threshold).
+
+    Returns:
+      [...] bool.
+
+    Raises:
+      ValueError: unknown rule.
+    """
+    if rule == "force":
+        return jnp.linalg.norm(force_residual, axis=-1) > contact_threshold
+    if rule == "touch":
+        return touch > touch_threshold
+    raise ValueError(f"rule={rule!r} is invalid; expected 'force' or 'touch'")
+
+
 def _record(st: _Static, root_ids: np.ndarray, d_pre, d_fwd, u) -> dict:
     """Frame fields from the pre-step state `d_pre` and the forward pass `d_fwd` at that state."""
     c0 = d_fwd.subtree_com[root_ids]  # [nbody, 3] reference point of cvel / cacc
@@ -459,10 +482,8 @@ def _record(st: _Static, root_ids: np.ndarray, d_pre, d_fwd, u) -> dict:
     is_f1 = (gg[:, 1] == st.finger_geom) & jnp.isin(gg[:, 0], obj)
     active = con.dist < con.includemargin
     contact_true = jnp.any((is_f0 | is_f1) & active)
-    if st.contact_label == "touch":
-        label = touch > st.touch_threshold
-    else:
-        label = jnp.linalg.norm(residual) > st.contact_threshold
+    label = contact_label(residual, touch, st.contact_label, st.contact_threshold,
+                          st.touch_threshold)
     return dict(
         qpos=d_pre.qpos, qvel=d_pre.qvel, ctrl=u,
         xpos=d_fwd.xpos, xquat=d_fwd.xquat, lin_vel=lin_vel, ang_vel=w,

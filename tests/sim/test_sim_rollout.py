@@ -167,6 +167,43 @@ def test_contact_label_agrees_with_true_contact(traj, cfg):
     assert frac >= 0.25
 
 
+def test_label_rules(traj, cfg):
+    """The label stored in the rollout is the configured rule applied to the recorded signals;
+    the touch rule is the alternative."""
+    force = ro.contact_label(traj.force_residual, traj.touch, "force", cfg.contact_threshold,
+                             cfg.touch_threshold)
+    np.testing.assert_array_equal(force, traj.contact)
+    touch = ro.contact_label(traj.force_residual, traj.touch, "touch", cfg.contact_threshold,
+                             cfg.touch_threshold)
+    np.testing.assert_array_equal(touch, np.asarray(traj.touch) > cfg.touch_threshold)
+    assert np.mean(np.asarray(touch) == np.asarray(traj.contact_true)) >= 0.95
+    with pytest.raises(ValueError, match="rule"):
+        ro.contact_label(traj.force_residual, traj.touch, "vision", 0.1, 0.01)
+
+
+def test_camera_sees_the_workspace(traj, scene):
+    """Every frame's pusher, fingertip and object centres project inside the 64x64 image of the
+    default camera (pinhole: fy = (H/2) / tan(fovy/2), camera looks along -z, y up)."""
+    m = scene.model
+    d = mujoco.MjData(m)
+    mujoco.mj_forward(m, d)
+    cam = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_CAMERA, scene.camera_name)
+    rot, pos = d.cam_xmat[cam].reshape(3, 3), d.cam_xpos[cam]
+    h = w = 64
+    f = (h / 2) / np.tan(np.deg2rad(m.cam_fovy[cam]) / 2)
+    tip = np.asarray(traj.geom_xpos[:, :, scene.finger_geom])  # capsule centre
+    ok = np.asarray(traj.status) == 0
+    pts = np.concatenate([np.asarray(traj.xpos[ok][:, :, [scene.pusher_body,
+                                                          *scene.object_bodies]]),
+                          tip[ok][:, :, None]], axis=2).reshape(-1, 3)
+    local = (pts - pos) @ rot  # camera frame
+    assert np.all(local[:, 2] < 0)  # in front of the camera
+    u = w / 2 + f * local[:, 0] / -local[:, 2]
+    v = h / 2 - f * local[:, 1] / -local[:, 2]
+    assert np.all((u > 2) & (u < w - 2) & (v > 2) & (v < h - 2)), (u.min(), u.max(), v.min(),
+                                                                    v.max())
+
+
 def test_free_fall_follows_gravity(crafted, scene, cfg):
     """An object dropped from 0.5 m falls as MuJoCo's semi-implicit Euler integrates g t^2 / 2."""
     a = scene.object_qpos_adr[0]
