@@ -29,8 +29,14 @@ Design decisions:
   or "stop" (stop_gradient on ĉ inside the vector field: the rollout treats ĉ(x(t)) as a given
   gate, so the classifier is trained by L^c alone and cannot be bent into a second dynamics
   network; the gradients of L^d are then exactly those of the rollout with ĉ frozen along the
-  path, which is consistent for every adjoint mode). Default "full"; see the model notes in the
-  report/bench for the measurement.
+  path, which is consistent for every adjoint mode). Default "full". Measured on a toy with
+  known latents (1-D finger pushing a 1-D object, contact = 1{|p_m - p_e| < 0.15}, 60% of
+  samples in contact; classifier + dynamics trained on L^c + L^d, 1500 Adam steps, 3 seeds,
+  latent_dim 2, width 32): classifier accuracy 0.996 either way; rollout MSE over 10 steps
+  3.4e-4 ("full") vs 3.2e-4 ("stop"), but the object's error in windows with contact 3.8e-4
+  ("full") vs 5.2e-4 ("stop"): letting L^d shape the gate helps where the gate matters.
+  The same toy showed that gating with 1{ĉ > 0.5} at evaluation makes the soft-trained rollouts
+  about 5x worse (1.8e-3): hard gating is an ablation, not a free improvement.
 - Hard gating 1{ĉ > 0.5} (ModelConfig.hard_gate or the `hard_gate` argument) is for
   evaluation: it makes the vector field discontinuous (the proposal's eq. 10) and has zero
   gradient with respect to the classifier.
