@@ -65,9 +65,9 @@ def ours(norm: bool, batch: int) -> tuple[Any, Any, Any]:
                    L.ConvTranspose2D(OUT_CH, 4, stride=2))
     k1, k2 = jax.random.split(jax.random.key(0))
     (_, z), p_enc = enc.init(k1, (batch, H, W, K * C_FRAME))
-    assert z == 2 * LATENT
     (_, h, w, c), p_dec = dec.init(k2, (2 * batch, LATENT))
-    assert (h, w, c) == (H, W, OUT_CH)
+    if z != 2 * LATENT or (h, w, c) != (H, W, OUT_CH):  # init predicts every shape
+        raise RuntimeError(f"autoencoder shapes: latents {z}, output {(h, w, c)}")
     params = {"encoder": p_enc, "decoder": p_dec}
 
     def loss_fn(p, x, target):
@@ -141,7 +141,19 @@ def flax_optax(norm: bool, batch: int) -> tuple[Any, Any, Any]:
 # ---------------------------------------------------------------------------- timing
 
 
-def measure(impl: str, build, norm: bool, batch: int, size: dict) -> dict[str, Any]:
+def _cost(compiled: Any) -> dict[str, float]:
+    """XLA's static cost estimate (flops, bytes accessed) of a compiled step, if available."""
+    try:
+        ca = compiled.cost_analysis()
+    except Exception:  # noqa: BLE001 - some backends do not implement it
+        return {}
+    if isinstance(ca, list | tuple):
+        ca = ca[0] if ca else {}
+    return dict(ca or {})
+
+
+def prepare(impl: str, build, norm: bool, batch: int) -> dict[str, Any]:
+    """Builds and compiles one implementation's step; returns its runner and facts."""
     from contactjax.nn.layers import param_count
 
     step, params, state = build(norm, batch)
@@ -152,16 +164,38 @@ def measure(impl: str, build, norm: bool, batch: int, size: dict) -> dict[str, A
     jitted = jax.jit(step, donate_argnums=(0, 1))
     compiled, compile_s = C.compile_time(jitted, params, state, x, target)
     carry = {"p": params, "s": state, "loss": None}
+    cost = _cost(compiled)
 
     def run() -> None:
         carry["p"], carry["s"], carry["loss"] = compiled(carry["p"], carry["s"], x, target)
         C.block((carry["p"], carry["s"], carry["loss"]))
 
-    t = C.time_fn(run, repeats=size["repeats"], warmup=3, min_time=size["min_time"])
     return {"impl": impl, "norm": "group" if norm else "none", "batch": batch,
-            "params": n_params, "compile_s": compile_s, "step_ms": 1e3 * t["median_s"],
-            "min_ms": 1e3 * t["min_s"], "n": t["n"],
-            "samples_per_s": batch / t["median_s"], "final_loss": float(carry["loss"])}
+            "params": n_params, "compile_s": compile_s, "run": run, "carry": carry,
+            "gflop": cost.get("flops", float("nan")) / 1e9,
+            "hlo_mb": cost.get("bytes accessed", float("nan")) / 1e6,
+            "medians": [], "mins": [], "n": 0}
+
+
+def measure(prepared: list[dict[str, Any]], size: dict) -> list[dict[str, Any]]:
+    """Times the prepared steps in the order A B ... B A (drift and clock warm-up hit both
+    alike); each row reports the better of its two medians."""
+    order = prepared + prepared[::-1]
+    for item in order:
+        t = C.time_fn(item["run"], repeats=size["repeats"], warmup=3, min_time=size["min_time"])
+        item["medians"].append(t["median_s"])
+        item["mins"].append(t["min_s"])
+        item["n"] += t["n"]
+    rows = []
+    for item in prepared:
+        med = min(item["medians"])
+        rows.append({"impl": item["impl"], "norm": item["norm"], "batch": item["batch"],
+                     "params": item["params"], "compile_s": item["compile_s"],
+                     "gflop": item["gflop"], "hlo_mb": item["hlo_mb"],
+                     "step_ms": 1e3 * med, "min_ms": 1e3 * min(item["mins"]), "n": item["n"],
+                     "samples_per_s": item["batch"] / med,
+                     "final_loss": float(item["carry"]["loss"])})
+    return rows
 
 
 def main(argv: list[str] | None = None) -> dict[str, Any]:
@@ -174,7 +208,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     norms = {"group": [True], "none": [False], "both": [True, False]}[args.norm]
     notes = [f"input [{batch}, {H}, {W}, {K * C_FRAME}] float32, latents 2x{LATENT}, decoder "
              f"output [{2 * batch}, {H}, {W}, {OUT_CH}]; step = fwd + bwd + optimizer, jitted, "
-             "donated; ratio = ours / flax+optax step time (< 1: ours faster)"]
+             "donated; ratio = ours / flax+optax step time (< 1: ours faster); gflop / hlo_mb: "
+             "XLA's static cost estimate (flops, bytes accessed) of the compiled step"]
     try:
         import flax
         import optax
@@ -188,17 +223,18 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     with warnings.catch_warnings():
         warnings.filterwarnings("ignore", message=".*donated buffers.*")
         for norm in norms:
-            ours_row = measure("contactjax", ours, norm, batch, size)
-            rows.append(ours_row)
+            prepared = [prepare("contactjax", ours, norm, batch)]
             if have_flax:
-                ref = measure("flax+optax", flax_optax, norm, batch, size)
-                if ref["params"] != ours_row["params"]:
-                    notes.append(f"param counts differ: ours {ours_row['params']}, "
-                                 f"flax {ref['params']}")
-                ours_row["ratio"] = ours_row["step_ms"] / ref["step_ms"]
-                rows.append(ref)
-    cols = ["impl", "norm", "batch", "params", "compile_s", "step_ms", "min_ms", "n",
-            "samples_per_s", "ratio", "final_loss"]
+                prepared.append(prepare("flax+optax", flax_optax, norm, batch))
+            pair = measure(prepared, size)
+            if len(pair) == 2:
+                if pair[0]["params"] != pair[1]["params"]:
+                    notes.append(f"param counts differ: ours {pair[0]['params']}, "
+                                 f"flax {pair[1]['params']}")
+                pair[0]["ratio"] = pair[0]["step_ms"] / pair[1]["step_ms"]
+            rows.extend(pair)
+    cols = ["impl", "norm", "batch", "params", "gflop", "hlo_mb", "compile_s", "step_ms",
+            "min_ms", "n", "samples_per_s", "ratio", "final_loss"]
     return C.report("nn: autoencoder train step", rows, args.out, notes=notes, columns=cols)
 
 
