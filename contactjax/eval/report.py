@@ -317,8 +317,26 @@ def markdown_report(agg: Mapping[str, Any], targets: Sequence[Mapping[str, Any]]
 # ---------------------------------------------------------------------------- plots
 
 
+_BASELINE_STYLES = {"DMDc": ":", "eDMDc": "-.", "SINDYc": (0, (4, 1, 1, 1, 1, 1))}
+
+
+def _style(var: str) -> dict[str, Any]:
+    """Line style: colour by latent space (model kind), dash by baseline / hard gate."""
+    space = var.split(" @ ")[-1].split(" (")[0]
+    color = {"residual": "C0", "blackbox": "C3"}.get(space, "C2")
+    if " @ " in var:
+        return {"color": color, "ls": _BASELINE_STYLES.get(var.split(" @ ")[0], "--"),
+                "lw": 1.2, "alpha": 0.8}
+    return {"color": color, "ls": "--" if "hard" in var else "-", "lw": 2.0, "alpha": 1.0}
+
+
 def plot_metric(agg: Mapping[str, Any], split: str, metric: str, path: str | Path) -> Path:
-    """Error (or score) vs horizon, one line per model with its 95 % band, as a PNG."""
+    """Error (or score) vs horizon as a PNG with two panels.
+
+    Left: the learned models (and the hard-gated rollout), mean over seeds with the 95 % t band.
+    Right: the same means together with the classical baselines fitted in each model's latent
+    space (no bands; log scale when the values span more than two decades).
+    """
     import matplotlib
 
     matplotlib.use("Agg")
@@ -326,29 +344,32 @@ def plot_metric(agg: Mapping[str, Any], split: str, metric: str, path: str | Pat
 
     hs = np.asarray(agg["horizons_s"])
     label, unit, lower = METRICS.get(metric, (metric, "", True))
-    fig, ax = plt.subplots(figsize=(6.0, 3.8), dpi=110)
-    for var, e in agg["splits"][split].items():
-        if metric not in e["per_horizon"]:
-            continue
-        m = e["per_horizon"][metric]
-        mean = np.asarray(m["mean"], np.float64)
-        lo, hi = np.asarray(m["lo"], np.float64), np.asarray(m["hi"], np.float64)
-        style = "--" if ("@" in var or "hard" in var) else "-"
-        (line,) = ax.plot(hs, mean, style, label=f"{var} (n={m['n']})")
-        if np.all(np.isfinite(lo)):
-            ax.fill_between(hs, lo, hi, color=line.get_color(), alpha=0.2)
-    ax.set_xlabel("horizon after t_0 (s of simulated time)")
-    ax.set_ylabel(f"{label}{f' ({unit})' if unit else ''}", fontsize=8)
-    ax.set_title(f"{SPLIT_TITLES.get(split, split).split(' (')[0]}: {label}", fontsize=9)
-    if lower:
-        finite = [np.asarray(e["per_horizon"][metric]["mean"]) for e in
-                  agg["splits"][split].values() if metric in e["per_horizon"]]
-        pos = np.concatenate(finite) if finite else np.array([])
-        pos = pos[np.isfinite(pos) & (pos > 0)]
-        if pos.size and pos.max() / max(pos.min(), 1e-12) > 100:
+    entries = {v: e["per_horizon"][metric] for v, e in agg["splits"][split].items()
+               if metric in e["per_horizon"]}
+    fig, axes = plt.subplots(1, 2, figsize=(10.0, 3.8), dpi=110)
+    for panel, ax in enumerate(axes):
+        shown = []
+        for var, m in entries.items():
+            if panel == 0 and " @ " in var:
+                continue
+            mean = np.asarray(m["mean"], np.float64)
+            st = _style(var)
+            ax.plot(hs, mean, label=f"{var} (n={m['n']})", **st)
+            shown.append(mean)
+            lo, hi = np.asarray(m["lo"], np.float64), np.asarray(m["hi"], np.float64)
+            if panel == 0 and np.all(np.isfinite(lo)):
+                ax.fill_between(hs, lo, hi, color=st["color"], alpha=0.15, lw=0)
+        vals = np.concatenate(shown) if shown else np.array([])
+        pos = vals[np.isfinite(vals) & (vals > 0)]
+        if lower and pos.size and pos.max() / max(pos.min(), 1e-12) > 100 and panel == 1:
             ax.set_yscale("log")
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=6, loc="best")
+        ax.set_xlabel("horizon after t_0 (s of simulated time)")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=6, loc="best")
+        ax.set_title("learned models (95% t band over seeds)" if panel == 0 else
+                     "with classical baselines (means)", fontsize=8)
+    axes[0].set_ylabel(f"{label}{f' ({unit})' if unit else ''}", fontsize=8)
+    fig.suptitle(f"{SPLIT_TITLES.get(split, split).split(' (')[0]}: {label}", fontsize=9)
     fig.tight_layout()
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
