@@ -128,6 +128,8 @@ TABLE_HALF = 0.6
 # (a valid pose for mj_setConst; rollouts place every object on the table).
 REF_X = 0.15
 REF_DZ = 0.12
+# Euler's implicit damping is disabled (one factorization less per step): the stiffest damping,
+# the z slide's, has h c / m ~ 0.25, far inside explicit Euler's stability bound of 2.
 # Collision bits: table 1, finger 2, objects 3 (collide with both). Finger-table pairs are
 # excluded (the fingertip cannot reach the table), the pusher box is visual only.
 _BITS = {"table": (1, 1), "finger": (2, 2), "object": (3, 3), "visual": (0, 0)}
@@ -285,7 +287,9 @@ def _scene_xml(config, mesh_data: dict) -> str:
     return f"""<mujoco model="contactjax_pusher">
   <compiler angle="radian" autolimits="true"/>
   <option timestep="{c.timestep}" iterations="{c.solver_iterations}"
-          ls_iterations="{c.ls_iterations}" gravity="0 0 -9.81"/>
+          ls_iterations="{c.ls_iterations}" gravity="0 0 -9.81">
+    <flag eulerdamp="disable"/>
+  </option>
   <visual><global offwidth="640" offheight="640"/></visual>
   <asset>
     {' '.join(assets)}
