@@ -170,11 +170,11 @@ def test_norms_match_float64_reference():
     mu = g.mean(axis=(1, 2, 4), keepdims=True)
     var = ((g - mu) ** 2).mean(axis=(1, 2, 4), keepdims=True)
     ref = ((g - mu) / np.sqrt(var + 1e-5)).reshape(x.shape) * scale + bias
-    np.testing.assert_allclose(L.GroupNorm(2).apply(p, jnp.asarray(x)), ref, atol=1e-5)
+    np.testing.assert_allclose(jax.jit(L.GroupNorm(2).apply)(p, jnp.asarray(x)), ref, atol=1e-5)
     mu = xd.mean(-1, keepdims=True)
     var = xd.var(-1, keepdims=True)
     ref = (xd - mu) / np.sqrt(var + 1e-5) * scale + bias
-    np.testing.assert_allclose(L.LayerNorm().apply(p, jnp.asarray(x)), ref, atol=1e-5)
+    np.testing.assert_allclose(jax.jit(L.LayerNorm().apply)(p, jnp.asarray(x)), ref, atol=1e-5)
 
 
 def test_activations_match_formulas():
@@ -329,14 +329,13 @@ def test_norm_one_pass_statistics_survive_large_offsets_and_have_exact_gradients
         var = ((g - mu) ** 2).mean(axis=(1, 2, 4), keepdims=True)
         return ((g - mu) / jnp.sqrt(var + 1e-5)).reshape(x.shape) * p["scale"] + p["bias"]
 
-    y = gn.apply(p, jnp.asarray(x))
+    y = jax.jit(gn.apply)(p, jnp.asarray(x))
     with jax.enable_x64(True):
-        xd = jnp.asarray(x, jnp.float64)
-        ref = two_pass(xd)
+        ref = jax.jit(two_pass)(jnp.asarray(x, jnp.float64))
     np.testing.assert_allclose(y, ref, atol=2e-4)
     x0 = jnp.asarray(x - 1e4)
-    g_small = jax.grad(lambda x: jnp.sum(jnp.sin(gn.apply(p, x))))(x0)
+    g_small = jax.jit(jax.grad(lambda x: jnp.sum(jnp.sin(gn.apply(p, x)))))(x0)
     with jax.enable_x64(True):
-        gref_small = jax.grad(lambda x: jnp.sum(jnp.sin(two_pass(x))))(
+        gref_small = jax.jit(jax.grad(lambda x: jnp.sum(jnp.sin(two_pass(x)))))(
             jnp.asarray(x0, jnp.float64))
     np.testing.assert_allclose(g_small, gref_small, rtol=1e-4, atol=1e-5)
