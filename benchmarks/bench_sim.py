@@ -18,6 +18,7 @@ mjx.step loop on an H200 with these settings; our rollout adds the rne_postconst
 force/torque sensors and per-frame recording), vs ~1e6 for the C engine on 16 cores: ratio ~3x.
 
     python benchmarks/bench_sim.py [--size small|full] [--out FILE] [--device auto|cpu|gpu]
+                                   [--batches 16384,65536]
 """
 
 from __future__ import annotations
@@ -111,9 +112,18 @@ def _accuracy(scene, params, qpos: np.ndarray, ctrl: np.ndarray, frame_skip: int
 def main(argv: list[str] | None = None) -> dict[str, Any]:
     p = C.parser(__doc__.split("\n")[0])
     p.add_argument("--device", choices=("auto", "cpu", "gpu"), default="auto")
+    p.add_argument("--batches", default=None,
+                   help="comma-separated MJX batch sizes overriding --size's list")
     args = p.parse_args(argv)
     size = C.resolve_size(args.size)
-    sz = SIZES[size]
+    sz = dict(SIZES[size])
+    if args.batches:
+        try:
+            sz["batches"] = [int(x) for x in args.batches.split(",")]
+        except ValueError:
+            p.error(f"--batches: expected comma-separated integers, got {args.batches!r}")
+        if min(sz["batches"]) < 1:
+            p.error(f"--batches: sizes must be >= 1, got {args.batches!r}")
     dev = _device(args.device)
 
     from contactjax.config import SimConfig
