@@ -427,18 +427,21 @@ def fit(task: Task, optimizer: Any, state: TrainState, data: Any, *, run_dirs: S
             r.status, r.message = "finished", f"already at step {step} >= steps={total_steps}"
         return state, results
 
-    xs = next_xs()
-    t0 = time.perf_counter()
-    compiled = call_jit.lower(state, data, xs, total_arr).compile()
-    compile_s = time.perf_counter() - t0
-    for lg in logs:
-        lg.write({"kind": "event", "step": step, "event": "compiled", "compile_s": compile_s})
-    bar = tqdm(total=total_steps, initial=step, unit="step", disable=not progress,
-               dynamic_ncols=True, leave=True)
-    last_ckpt = step
-    start_wall = time.perf_counter()
-    try:
-        with graceful_signals(stop):
+    # Signals are routed to `stop` from here on, so a SIGTERM during the (long) compile also
+    # ends in a clean checkpoint-and-exit after it.
+    with graceful_signals(stop):
+        xs = next_xs()
+        t0 = time.perf_counter()
+        compiled = call_jit.lower(state, data, xs, total_arr).compile()
+        compile_s = time.perf_counter() - t0
+        for lg in logs:
+            lg.write({"kind": "event", "step": step, "event": "compiled",
+                      "compile_s": compile_s})
+        bar = tqdm(total=total_steps, initial=step, unit="step", disable=not progress,
+                   dynamic_ncols=True, leave=True)
+        last_ckpt = step
+        start_wall = time.perf_counter()
+        try:
             while step < total_steps and not stop and any(alive):
                 t_call = time.perf_counter()
                 state, m = compiled(state, data, xs, total_arr)
@@ -482,8 +485,8 @@ def fit(task: Task, optimizer: Any, state: TrainState, data: Any, *, run_dirs: S
             if stop and last_ckpt != step:
                 checkpoint(to_host(state), step)
                 last_ckpt = step
-    finally:
-        bar.close()
+        finally:
+            bar.close()
     for r in results:
         if r.status == "running":
             r.step = step
