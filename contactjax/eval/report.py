@@ -486,7 +486,8 @@ def _json_safe(obj: Any) -> Any:
 
 def write_report(out_dir: str | Path, runs: Sequence[Mapping[str, Any]], *,
                  meta: Mapping[str, Any] | None = None,
-                 videos: Sequence[str | Path] = ()) -> dict[str, Path]:
+                 videos: Sequence[str | Path] = (),
+                 plot_metrics: Sequence[str] = PLOT_METRICS) -> dict[str, Path]:
     """Aggregates runs and writes report.md, results.json and plots/*.png into out_dir.
 
     Args:
@@ -494,6 +495,7 @@ def write_report(out_dir: str | Path, runs: Sequence[Mapping[str, Any]], *,
       runs: per-run results (module docstring).
       meta: facts printed at the top (configs, device, dates).
       videos: already written video files (linked relative to out_dir).
+      plot_metrics: the metrics that get a PNG per split.
 
     Returns:
       {"report": path, "json": path, "plots": [paths]...} as a dict of Paths.
@@ -508,7 +510,7 @@ def write_report(out_dir: str | Path, runs: Sequence[Mapping[str, Any]], *,
     plots: dict[str, str] = {}
     paths: dict[str, Any] = {"plots": []}
     for split in agg["splits"]:
-        for metric in PLOT_METRICS:
+        for metric in plot_metrics:
             if not any(metric in e["per_horizon"] for e in agg["splits"][split].values()):
                 continue
             p = plot_metric(agg, split, metric, out / "plots" / f"{split}_{metric}.png")

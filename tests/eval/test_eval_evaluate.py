@@ -66,7 +66,7 @@ def runs(tmp_path_factory):
 
     root = tmp_path_factory.mktemp("runs")
     out = []
-    for kind, seed in (("residual", 0), ("blackbox", 1), ("residual", 2)):
+    for kind, seed in (("residual", 0), ("blackbox", 1)):
         cfg = _config(kind, seed)
         params = init_params(jax.random.key(seed), ModelSpec.from_config(cfg))
         d = root / f"{kind}_{seed}"
@@ -103,7 +103,7 @@ def test_load_run_restores_parameters(runs):
 
 
 def test_metrics_against_an_independent_recomputation(results):
-    (run, res), _ = results[0][0], None
+    run, res = results[0][0]
     splits = results[1]
     ws = splits["in_distribution"]
     spec = run.spec
@@ -183,15 +183,19 @@ def test_report_builds_from_tiny_runs(results, tmp_path):
     v = rp.write_video(tmp_path / "videos" / "rollout_residual.gif", frames)
     for r in res:
         r.pop("_video", None)
-    paths = rp.write_report(tmp_path, res, meta={"test": "tiny"}, videos=[v])
+    paths = rp.write_report(tmp_path, res, meta={"test": "tiny"}, videos=[v],
+                            plot_metrics=("latent_err",))
     data = json.loads(paths["json"].read_text())
     agg = data["aggregate"]["splits"]["in_distribution"]
-    assert agg["residual"]["n_seeds"] == 2 and agg["blackbox"]["n_seeds"] == 1
-    vals = [r["splits"]["in_distribution"]["residual"]["per_horizon"]["iou_e"][H] for r in
-            (res[0], res[2])]
-    assert agg["residual"]["per_horizon"]["iou_e"]["mean"][H] == pytest.approx(np.mean(vals))
+    assert agg["residual"]["n_seeds"] == 1 and agg["blackbox"]["n_seeds"] == 1
+    val = res[0]["splits"]["in_distribution"]["residual"]["per_horizon"]["iou_e"][H]
+    assert agg["residual"]["per_horizon"]["iou_e"]["mean"][H] == pytest.approx(val)
+    assert agg["residual"]["per_horizon"]["iou_e"]["lo"][H] is None  # one seed: no interval
     text = paths["report"].read_text()
     assert "rollout_residual.gif" in text and "| residual (hard gate) |" in text
+    assert "1 seed: no interval" in text
+    assert [p.name for p in paths["plots"]] == ["in_distribution_latent_err.png",
+                                                "ood_latent_err.png"]
 
 
 def test_pose_targets_from_record_read_the_scene_joints():

@@ -75,7 +75,8 @@ def test_write_report_files(tmp_path):
     assert frames.shape == (t, 2 * hh * 2, 5 * ww * 2, 3) and frames.dtype == np.uint8
     vid = R.write_video(tmp_path / "videos" / "residual.gif", frames)
     assert iio.imread(vid, index=None).shape[0] == t
-    paths = R.write_report(tmp_path, _runs(), meta={"preset": "synthetic"}, videos=[vid])
+    paths = R.write_report(tmp_path, _runs(), meta={"preset": "synthetic"}, videos=[vid],
+                           plot_metrics=("latent_err", "iou_e"))
     text = paths["report"].read_text()
     assert "## Targets" in text and "videos/residual.gif" in text and "Out of distribution" in text
     data = json.loads(paths["json"].read_text())
