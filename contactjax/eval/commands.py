@@ -2,8 +2,8 @@
 
     contactjax evaluate RUN_DIR [RUN_DIR ...] [--out DIR] [--horizon S] [--n-traj N]
         [--starts-per-traj N] [--batch-size B] [--fit-traj N] [--baselines dmdc,edmdc,sindyc|none]
-        [--no-ood] [--ood-size LO,HI] [--ood-mass LO,HI] [--ood-friction LO,HI]
-        [--no-hard-gate] [--no-video] [--no-progress]
+        [--edmd-dictionary poly|rbf] [--no-ood] [--ood-size LO,HI] [--ood-mass LO,HI]
+        [--ood-friction LO,HI] [--no-hard-gate] [--no-video] [--no-progress]
 
 A RUN_DIR is a directory of `contactjax train` (config.json + checkpoint.ckpt) or a sweep
 directory whose run_*/ children are runs. Writes report.md, results.json, plots/ and videos/.
@@ -74,6 +74,8 @@ def add_evaluate_arguments(parser: argparse.ArgumentParser) -> argparse.Argument
     parser.add_argument("--baselines", type=_baselines, default=d.baselines,
                         help=f"comma-separated subset of {','.join(KINDS)}, or none "
                              f"(default: all)")
+    parser.add_argument("--edmd-dictionary", choices=("poly", "rbf"), default=d.edmd_dictionary,
+                        help=f"eDMDc dictionary (default {d.edmd_dictionary})")
     parser.add_argument("--no-ood", action="store_true", help="skip the out-of-distribution split")
     parser.add_argument("--ood-size", type=_pair, default=o.size_range,
                         help=f"OOD object size range LO,HI in m (default {o.size_range})")
@@ -97,6 +99,7 @@ def eval_config_from_args(args: argparse.Namespace) -> Any:
     return EvalConfig(horizon_s=float(args.horizon), n_traj=args.n_traj,
                       starts_per_traj=args.starts_per_traj, batch_size=args.batch_size,
                       fit_traj=args.fit_traj, baselines=tuple(args.baselines),
+                      edmd_dictionary=args.edmd_dictionary,
                       hard_gate=not args.no_hard_gate, ood=ood, video=not args.no_video)
 
 

@@ -79,7 +79,8 @@ class EvalConfig:
       spaced starts). batch_size: windows per jitted evaluation call.
     fit_traj: training-distribution trajectories for the probe and the baselines (rounded up to
       whole sim chunks of DataConfig.shard_traj); fit_starts: windows per fit trajectory.
-    baselines: which of "dmdc", "edmdc", "sindyc" to fit; hard_gate: also roll the residual
+    baselines: which of "dmdc", "edmdc", "sindyc" to fit; edmd_dictionary: "poly" (degree-2
+      monomials) or "rbf" (64 Gaussians at k-means centres); hard_gate: also roll the residual
       model out with 1{c > 0.5}. ood: the OOD split's ranges (None: no OOD split).
     max_steps_per_interval: the ODE step budget of a rollout is at least this many steps per
       frame interval (the trained config's budget is sized for its training horizon).
@@ -93,6 +94,7 @@ class EvalConfig:
     fit_traj: int = 32
     fit_starts: int = 4
     baselines: tuple[str, ...] = ("dmdc", "edmdc", "sindyc")
+    edmd_dictionary: str = "poly"
     hard_gate: bool = True
     ood: OODConfig | None = OODConfig()
     max_steps_per_interval: int = 16
@@ -111,6 +113,8 @@ class EvalConfig:
         if not isinstance(self.baselines, tuple) or any(b not in bl.KINDS for b in
                                                          self.baselines):
             _fail(o, "baselines", self.baselines, f"a tuple of names from {bl.KINDS}")
+        if self.edmd_dictionary not in ("poly", "rbf"):
+            _fail(o, "edmd_dictionary", self.edmd_dictionary, "'poly' or 'rbf'")
         if self.ood is not None and not isinstance(self.ood, OODConfig):
             _fail(o, "ood", self.ood, "an OODConfig or None")
 
@@ -533,7 +537,9 @@ def fit_in_latent_space(run: LoadedRun, ws: WindowSet, ecfg: EvalConfig
     probe = pr.fit_linear_probe(x.reshape(-1, x.shape[-1]),
                                 ws.targets.reshape(-1, ws.targets.shape[-1]))
     cfg = run.config
-    fitted = {k: bl.fit_baseline(k, x, ws.batch.u, stride=cfg.data.stride, dt=cfg.sim.frame_dt)
+    options = {"edmdc": {"dictionary": ecfg.edmd_dictionary}}
+    fitted = {k: bl.fit_baseline(k, x, ws.batch.u, stride=cfg.data.stride, dt=cfg.sim.frame_dt,
+                                 **options.get(k, {}))
               for k in ecfg.baselines}
     return probe, fitted
 
@@ -680,7 +686,9 @@ def evaluate_runs(run_dirs: Sequence[str | Path], ecfg: EvalConfig, out_dir: str
             "horizon": f"{results[0]['horizons_s'][-1]:.3g} s in "
                        f"{len(results[0]['horizons_s']) - 1} window intervals",
             "held-out windows per split": ecfg.n_traj * ecfg.starts_per_traj,
-            "baselines": ", ".join(BASELINE_LABELS[b] for b in ecfg.baselines) or "none",
+            "baselines": (", ".join(BASELINE_LABELS[b] for b in ecfg.baselines) or "none") +
+                         (f" (eDMDc dictionary: {ecfg.edmd_dictionary})"
+                          if "edmdc" in ecfg.baselines else ""),
             "OOD split": _describe_ood(ecfg.ood),
             "device": f"{jax.devices()[0].device_kind} ({jax.default_backend()})"}
     info.update(meta or {})

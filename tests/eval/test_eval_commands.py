@@ -26,7 +26,9 @@ def test_defaults_and_options():
     assert (e.horizon_s, e.n_traj, e.baselines, e.hard_gate, e.video) == (1.5, 8, ("dmdc",),
                                                                          False, False)
     assert e.ood.friction_range == (0.1, 0.2)
-    assert eval_config_from_args(_parse(["r", "--no-ood", "--baselines", "none"])).ood is None
+    e = eval_config_from_args(_parse(["r", "--no-ood", "--baselines", "none",
+                                      "--edmd-dictionary", "rbf"]))
+    assert e.ood is None and e.baselines == () and e.edmd_dictionary == "rbf"
 
 
 def test_errors():

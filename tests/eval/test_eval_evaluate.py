@@ -260,6 +260,8 @@ def test_errors(tmp_path):
         ev.EvalConfig(horizon_s=0.0)
     with pytest.raises(ValueError, match="baselines"):
         ev.EvalConfig(baselines=("koopman",))
+    with pytest.raises(ValueError, match="edmd_dictionary"):
+        ev.EvalConfig(edmd_dictionary="fourier")
     with pytest.raises(ValueError, match="n_traj"):
         ev.EvalConfig(n_traj=0)
     with pytest.raises(ValueError, match="friction_range"):
