@@ -6,6 +6,7 @@ import functools
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from contactjax.config import Config, DataConfig, RenderConfig
 from contactjax.data.shards import RECORD_DTYPES
@@ -20,13 +21,14 @@ def tiny_config(**data) -> Config:
     return Config(data=DataConfig(**kw), render=RenderConfig(width=8, height=8, chunk=64))
 
 
-def _fake(key, config: Config, n: int, bad: tuple[int, ...] = (), visible: bool = True):
-    """A random trajectory record with RECORD_DTYPES fields; trajectories `bad` are flagged."""
-    t, h, w = config.data.n_frames, config.render.height, config.render.width
+@functools.partial(jax.jit, static_argnames=("n", "t", "h", "w", "dt"))
+def _fake(key, bad, visible, *, n: int, t: int, h: int, w: int, dt: float):
+    """A random trajectory record with RECORD_DTYPES fields; `bad` [n] bool flags trajectories.
+
+    Sizes are static ints (not the Config), so every test of the same sizes shares one compile.
+    """
     ks = jax.random.split(key, 10)
-    mask_e = jax.random.bernoulli(ks[3], 0.3, (n, t, h, w))
-    if not visible:
-        mask_e = jnp.zeros_like(mask_e)
+    mask_e = jax.random.bernoulli(ks[3], 0.3, (n, t, h, w)) & visible
     rec = {
         "rgb": jax.random.randint(ks[0], (n, t, h, w, 3), 0, 256),
         "depth": jax.random.uniform(ks[1], (n, t, h, w), minval=0.3, maxval=1.5),
@@ -38,21 +40,30 @@ def _fake(key, config: Config, n: int, bad: tuple[int, ...] = (), visible: bool 
         "contact_true": jax.random.bernoulli(ks[6], 0.5, (n, t)),
         "visible": jnp.any(mask_e, axis=(-2, -1)),
         "ctrl": jax.random.uniform(ks[7], (n, t, 5), minval=-1, maxval=1),
-        "time": jnp.broadcast_to(jnp.arange(t) * config.sim.frame_dt, (n, t)),
+        "time": jnp.broadcast_to(jnp.arange(t) * dt, (n, t)),
         "qpos": jax.random.normal(ks[8], (n, t, NQ)),
         "qvel": jax.random.normal(ks[9], (n, t, NV)),
         "xpos": jax.random.normal(ks[8], (n, t, NBODY, 3)),
         "xquat": jax.random.normal(ks[9], (n, t, NBODY, 4)),
-        "status": jnp.zeros((n,), jnp.int32).at[jnp.asarray(bad, jnp.int32)].set(1)
-        if bad else jnp.zeros((n,), jnp.int32),
+        "status": jnp.where(bad, 1, 0),
     }
     return {k: v.astype(RECORD_DTYPES[k]) for k, v in rec.items()}
 
 
 def make_fake(bad: tuple[int, ...] = (), visible: bool = True):
-    """A `(key, config, n) -> record` chunk program; chunk-local trajectories `bad` flagged."""
-    return jax.jit(functools.partial(_fake, bad=bad, visible=visible),
-                   static_argnames=("config", "n"))
+    """A `(key, config, n) -> record` chunk program; chunk-local trajectories `bad` flagged.
+
+    Works eagerly and under tracing (as `make_pool`'s lax.map path needs).
+    """
+
+    def fake(key, config: Config, n: int):
+        bad_mask = np.zeros(n, bool)
+        bad_mask[[i for i in bad if i < n]] = True
+        return _fake(key, jnp.asarray(bad_mask), jnp.asarray(visible), n=n,
+                     t=config.data.n_frames, h=config.render.height, w=config.render.width,
+                     dt=config.sim.frame_dt)
+
+    return fake
 
 
 class Counting:

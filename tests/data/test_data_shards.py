@@ -17,7 +17,7 @@ from contactjax.data.device import split_keys
 
 
 @pytest.fixture(scope="module")
-def dataset(tmp_path_factory, fake_chunk):
+def dataset(tmp_path_factory):
     """A fake dataset: 5 train trajectories in shards of 2 (train_00001 has a flagged one)."""
     cfg = tiny_config(n_traj=5, shard_traj=2, eval_traj=1)
     out = tmp_path_factory.mktemp("ds")
@@ -46,7 +46,7 @@ def test_manifest_records_every_shard_with_its_checksum(dataset):
     assert not list(out.glob(".*tmp*"))  # no temporary file left behind
 
 
-def test_shards_round_trip_exactly(dataset, fake_chunk):
+def test_shards_round_trip_exactly(dataset):
     cfg, out, manifest, _ = dataset
     train_key = split_keys(jax.random.key(cfg.data.seed))[0]
     want = make_fake(bad=(1,))(jax.random.fold_in(train_key, 2), cfg, 2)
