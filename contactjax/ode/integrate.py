@@ -107,10 +107,10 @@ def _prepare(func: Callable, y0: PyTree, ts: ArrayLike, args: tuple, *, method: 
             raise TypeError(f"every leaf of y0 must be floating point, got dtype {x.dtype} "
                             f"(shape {x.shape}); cast it, e.g. y0.astype(jnp.float32)")
     dtype = jnp.result_type(*jax.tree.leaves(y0))
-    if isinstance(ts, jax.core.Tracer):
-        ts_arr = ts.astype(dtype)
+    ts_np = _concrete(ts)
+    if ts_np is None:  # traced: checked inside the solve (status INVALID_TS)
+        ts_arr = jnp.asarray(ts).astype(dtype)
     else:
-        ts_np = np.asarray(ts)
         if ts_np.ndim != 1 or ts_np.shape[0] < 2:
             raise ValueError(f"ts must be a 1-D array of at least 2 times, got shape "
                              f"{ts_np.shape}")
@@ -137,6 +137,14 @@ def _prepare(func: Callable, y0: PyTree, ts: ArrayLike, args: tuple, *, method: 
             raise ValueError(f"func returned a leaf of shape {b.shape} where y0 has shape "
                              f"{a.shape}")
     return y0, ts_arr
+
+
+def _concrete(x: Any) -> np.ndarray | None:
+    """x as a NumPy array, or None when it is traced (inside jit/vmap/grad)."""
+    try:
+        return np.asarray(x)
+    except (jax.errors.TracerArrayConversionError, jax.errors.ConcretizationTypeError):
+        return None
 
 
 def _with_precision(func: Callable, precision: str | None) -> Callable:
@@ -297,7 +305,9 @@ def solve_controls(func: Callable, y0: PyTree, ts: ArrayLike, us: PyTree, *args:
     Raises:
       as `solve`; ValueError if a leaf of us does not have leading size N-1.
     """
-    n = np.shape(ts)[0] if not isinstance(ts, jax.core.Tracer) else ts.shape[0]
+    if np.ndim(ts) != 1:
+        raise ValueError(f"ts must be a 1-D array of at least 2 times, got shape {np.shape(ts)}")
+    n = np.shape(ts)[0]
     u_leaves = jax.tree.leaves(us)
     if not u_leaves:
         raise ValueError("us must be a pytree with at least one array leaf")
