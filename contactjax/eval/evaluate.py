@@ -145,8 +145,10 @@ def split_configs(config: Config, ecfg: EvalConfig) -> dict[str, Config]:
     h = eval_horizon(config, ecfg.horizon_s)
     d = config.data
     n_frames = (d.K - 1 + h) * d.stride + 1 + (ecfg.starts_per_traj - 1) * d.stride
+    # held-out keys need not match any training chunking: simulate no more than n_traj
     data = dataclasses.replace(d, H=h, n_frames=max(n_frames, d.K * d.stride + 1),
-                               batch_size=ecfg.batch_size)
+                               batch_size=ecfg.batch_size,
+                               shard_traj=min(d.shard_traj, ecfg.n_traj))
     out = {"in_distribution": config.replace(data=data)}
     if ecfg.ood is not None:
         out["ood"] = config.replace(data=data, sim=ood_sim_config(config.sim, ecfg.ood))
