@@ -59,7 +59,7 @@ def add_evaluate_arguments(parser: argparse.ArgumentParser) -> argparse.Argument
     parser.add_argument("run_dirs", nargs="+", type=Path, metavar="RUN_DIR",
                         help="run directories of `contactjax train`, or sweep directories")
     parser.add_argument("--out", type=Path, default=None,
-                        help="report directory (default: RUN_DIR/evaluation of the first run)")
+                        help="report directory (default: the first RUN_DIR/evaluation)")
     parser.add_argument("--horizon", type=_positive(float), default=d.horizon_s,
                         help=f"longest rollout horizon in seconds (default {d.horizon_s})")
     parser.add_argument("--n-traj", type=_positive(int), default=d.n_traj,
@@ -116,7 +116,7 @@ def evaluate_command(args: argparse.Namespace) -> int:
 
     ecfg = eval_config_from_args(args)
     dirs = expand_run_dirs(args.run_dirs)
-    out = args.out if args.out is not None else dirs[0] / "evaluation"
+    out = args.out if args.out is not None else Path(args.run_dirs[0]) / "evaluation"
     paths = evaluate_runs(dirs, ecfg, out, progress=not args.no_progress)
     import json
 
