@@ -37,7 +37,11 @@ from contactjax.ode.runge_kutta import rk_stages
 
 
 def _is_diff(x: Any) -> bool:
-    return jnp.issubdtype(jnp.result_type(x), jnp.inexact)
+    """Inexact array-likes get gradients; ints, bools and non-array leaves are passed through."""
+    try:
+        return bool(jnp.issubdtype(jnp.result_type(x), jnp.inexact))
+    except TypeError:
+        return False
 
 
 def partition(tree: PyTree) -> tuple[list, list, Any]:

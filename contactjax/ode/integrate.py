@@ -125,7 +125,17 @@ def _prepare(func: Callable, y0: PyTree, ts: ArrayLike, args: tuple, *, method: 
         raise ValueError(f"ts must be a 1-D array of at least 2 times, got shape {ts_arr.shape}")
     fargs = args if u_example is None else (u_example, *args)
     try:
-        out = jax.eval_shape(lambda y, t, a: func(y, t, *a), y0, ts_arr[0], fargs)
+        leaves, treedef = jax.tree.flatten(fargs)
+        is_arr = [isinstance(x, jax.Array | np.ndarray | np.generic | float | int | complex)
+                  for x in leaves]
+
+        def shaped(y, t, arrs):  # non-array leaves (configs, callables) are closed over
+            it = iter(arrs)
+            full = [next(it) if a else x for a, x in zip(is_arr, leaves, strict=True)]
+            return func(y, t, *jax.tree.unflatten(treedef, full))
+
+        out = jax.eval_shape(shaped, y0, ts_arr[0], [x for a, x in zip(is_arr, leaves,
+                                                                        strict=True) if a])
     except Exception as e:  # noqa: BLE001 - re-raised with context
         raise type(e)(f"func(y0, ts[0], *args) failed while checking shapes: {e}") from e
     s_in, s_out = jax.tree.structure(y0), jax.tree.structure(out)

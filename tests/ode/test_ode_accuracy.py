@@ -177,3 +177,27 @@ def test_tolerance_is_respected_and_steps_grow_with_accuracy():
     assert errs[0] > 10 * errs[1]
     assert errs[0] < 1e-2
     assert errs[1] < 1e-6
+
+
+def test_static_args_int_args_and_decreasing_controls():
+    """Non-array args (a config object) are passed through; integer args get no gradient;
+    controls integrate backwards in time too (analytic: y' = u_i on each interval)."""
+
+    class Gain:
+        value = 2.0
+
+    def f(y, t, p, cfg, n):
+        return -p * cfg.value * n * y
+
+    ts = np.linspace(1.0, 0.0, 4)
+    g = jax.grad(lambda p: jnp.sum(odeint(f, jnp.ones(2), ts, p, Gain(), jnp.int32(2),
+                                          rtol=1e-7, atol=1e-9)))(0.5)
+    s = 1.0 - ts  # y(t) = exp(4 p (1 - t))
+    assert float(g) == pytest.approx(2 * np.sum(4 * s * np.exp(2.0 * s)), rel=1e-5)
+    from contactjax.ode import odeint_controls
+
+    us = jnp.array([1.0, 2.0, 3.0])
+    for method in ("dopri5", "rk4"):
+        ys = odeint_controls(lambda y, t, u: u * jnp.ones_like(y), jnp.zeros(2), ts, us,
+                             method=method)
+        np.testing.assert_allclose(ys[:, 0], [0.0, -1 / 3, -1.0, -2.0], atol=1e-6)
