@@ -19,11 +19,18 @@ Input normalisation (fixed, not learnt, so that a checkpoint is self-describing)
 Decoder φ, shared by x_m and x_e (eq. 13: the same weights decode both halves, so the encoder is
 not pushed to tell manipulator and object apart by anything but the targets): Dense from
 latent_dim to a feature map of (ceil(Hh / 2^n), ceil(Wh / 2^n), dec_channels[0]), n =
-len(dec_channels), SiLU, n transposed 4x4 stride-2 convolutions with dec_channels[i] channels
-(SiLU after each), a 3x3 convolution to 3 channels, cropped to [Hh, Wh]. Channel 0 is the mask
-logit (Î^s = sigmoid(logit); the loss uses the logit), channels 1-2 the flow (du, dv) in pixels
-per window interval, as Batch.flow_m / flow_e.
-"""
+len(dec_channels), SiLU, then n times: a 3x3 convolution with dec_channels[i] channels, SiLU,
+nearest-neighbour 2x upsampling; a 3x3 convolution to 3 channels at full resolution, cropped to
+[Hh, Wh]. Channel 0 is the mask logit (Î^s = sigmoid(logit); the loss uses the logit), channels
+1-2 the flow (du, dv) in pixels per window interval, as Batch.flow_m / flow_e.
+
+Why convolve-then-upsample (a resize-convolution decoder, cf. Odena, Dumoulin & Olah 2016,
+"Deconvolution and checkerboard artifacts"): the decoder runs on 2 (H+1) images per window, so
+it dominates a training step; convolving at the lower resolution before each upsampling costs
+~3.6x fewer multiply-adds than upsample-then-convolve with the default channels, and transposed
+convolutions (input-dilated convolutions) are slow on XLA's CPU backend. Measured on this 2-core
+machine (loaded), decoding 288 64x64 images with dec_channels (64, 32, 16): transposed 4x4
+convolutions 7.4 s, upsample-then-conv 6.8 s, conv-then-upsample (this) 2.1 s."""
 
 from __future__ import annotations
 
@@ -85,7 +92,10 @@ def _decoder(cfg: ModelConfig, hw: tuple[int, int]) -> nnl.Layer:
         ("dense", nnl.Dense(h0 * w0 * c0)),
         ("reshape", nnl.Reshape((h0, w0, c0))),
         ("act", nnl.Activation(_ACT)),
-        ("up", nnl.CNN(cfg.dec_channels, 4, 2, activation=_ACT, transpose=True)),
+        ("up", nnl.serial(*[
+            (name, layer) for i, c in enumerate(cfg.dec_channels) for name, layer in (
+                (f"conv{i}", nnl.Conv2D(c, 3)), (f"{_ACT}{i}", nnl.Activation(_ACT)),
+                (f"up{i}", nnl.Upsample2D(2)))])),
         ("head", nnl.Conv2D(3, 3)),
     )
 
