@@ -566,7 +566,10 @@ def evaluate_run(run: LoadedRun, ecfg: EvalConfig, fit_ws: WindowSet,
     probe, fitted = fit_in_latent_space(run, fit_ws, ecfg)
     h = eval_horizon(cfg, ecfg.horizon_s)
     s = cfg.data.stride
-    spec = _eval_spec(run.spec, h * s, ecfg.max_steps_per_interval)
+    # only the rollout needs the longer step budget; everything else keeps the run's spec (and
+    # so shares its compiled programs)
+    ode_spec = _eval_spec(run.spec, h * s, ecfg.max_steps_per_interval)
+    spec = run.spec
     variants = [(run.kind, False)]
     if run.kind == "residual" and ecfg.hard_gate:
         variants.append((f"{run.kind} (hard gate)", True))
@@ -582,8 +585,8 @@ def evaluate_run(run: LoadedRun, ecfg: EvalConfig, fit_ws: WindowSet,
             x_true = encode_times(run.params, spec, b["frames"])
             enc_acc = _add(enc_acc, encoded_sums(run.params, spec, b, t, x_true, probe, valid))
             for name, hard in variants:
-                x_hat, status = model_rollout(run.params, spec, x_true[:, 0], b["u"], b["dt"], s,
-                                              hard)
+                x_hat, status = model_rollout(run.params, ode_spec, x_true[:, 0], b["u"],
+                                              b["dt"], s, hard)
                 status_bad += int(np.asarray(status) != 0)
                 accs[name] = _add(accs.get(name), rollout_sums(run.params, spec, b, t, x_true,
                                                                x_hat, probe, valid))
