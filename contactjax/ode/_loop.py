@@ -151,7 +151,6 @@ def integrate(vf: VF, y0: PyTree, ts: Array, args: Any, opts: Options, *,
     span = jnp.abs(t_end - t0)
     seg0 = jnp.zeros((), jnp.int32)
     ctrl = opts.controller
-    differentiable = loop == "scan"
 
     def fn(y, t, seg):
         return vf(y, t, seg, args)
@@ -267,8 +266,6 @@ def integrate(vf: VF, y0: PyTree, ts: Array, args: Any, opts: Options, *,
     if loop == "while":
         s = lax.while_loop(lambda s: ~s.done, attempt, s0)
     elif loop == "scan":
-        del differentiable
-
         def body(s, _):
             return lax.cond(s.done, lambda s: s, attempt, s), None
 
