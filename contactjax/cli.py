@@ -1,7 +1,7 @@
 """The `contactjax` command line.
 
     contactjax generate --preset quick --out DIR [--config FILE] [--n-traj N] [--n-frames T]
-                        [--seed S] [--chunk C] [--overwrite]
+                        [--seed S] [--chunk C] [--preview] [--no-resume]
     contactjax bench [--only sim,render,...] [--out FILE] [--size small|full]
 
 Bad arguments print one line `contactjax: error: ...` and exit with status 2; no traceback.
@@ -55,20 +55,24 @@ def build_parser() -> argparse.ArgumentParser:
     p = _Parser(prog="contactjax", description=__doc__.split("\n")[0])
     sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
 
-    g = sub.add_parser("generate", help="simulate trajectories and write them to a directory")
+    g = sub.add_parser("generate", help="simulate and render a labelled dataset into a directory")
     g.add_argument("--preset", choices=sorted(PRESETS), default="quick",
                    help="configuration preset (default: quick)")
     g.add_argument("--config", type=Path, default=None,
                    help="a Config JSON file (overrides --preset)")
     g.add_argument("--out", type=Path, required=True, help="output directory")
     g.add_argument("--n-traj", type=_positive_int, default=None,
-                   help="trajectories (default: the config's data.n_traj)")
+                   help="training trajectories (default: the config's data.n_traj)")
     g.add_argument("--n-frames", type=_positive_int, default=None,
                    help="frames per trajectory (default: the config's data.n_frames)")
-    g.add_argument("--seed", type=_seed, default=0, help="PRNG seed (default 0)")
+    g.add_argument("--seed", type=_seed, default=None,
+                   help="dataset seed (default: the config's data.seed)")
     g.add_argument("--chunk", type=_positive_int, default=None,
-                   help="trajectories per file (default: the config's data.shard_traj)")
-    g.add_argument("--overwrite", action="store_true", help="replace an existing dataset")
+                   help="trajectories per shard (default: the config's data.shard_traj)")
+    g.add_argument("--preview", action="store_true",
+                   help="also write preview.png and preview.gif (RGB, depth, masks, flow)")
+    g.add_argument("--no-resume", action="store_true",
+                   help="regenerate every shard instead of keeping complete ones")
     g.add_argument("--no-progress", action="store_true", help="no progress bar")
 
     b = sub.add_parser("bench", help="run the benchmarks (benchmarks/bench_*.py)")
@@ -93,71 +97,30 @@ def _load_config(args) -> Any:
     return preset(args.preset)
 
 
-def generate(config, out: str | Path, *, n_traj: int | None = None, n_frames: int | None = None,
-             seed: int = 0, chunk: int | None = None, overwrite: bool = False,
-             progress: bool = True) -> Path:
-    """Simulates `n_traj` trajectories in chunks and writes them to `out` (see contactjax.sim.io).
-
-    Every chunk is one `simulate` call of the same shape (one compiled program); the last chunk is
-    simulated full size and truncated. Chunk k uses key fold_in(PRNGKey(seed), k).
-
-    Args:
-      config: a Config; n_traj / n_frames / chunk default to config.data's n_traj, n_frames and
-        shard_traj.
-      out: output directory.
-      seed: PRNG seed; overwrite: replace an existing dataset; progress: show a tqdm bar.
-
-    Returns:
-      The manifest's path.
-
-    Raises:
-      ValueError: bad sizes, or `out` already holds a dataset and overwrite is False.
-    """
-    import jax
-    from tqdm import tqdm
-
-    from contactjax.sim.io import TrajectoryWriter
-    from contactjax.sim.rollout import simulate
-
-    n_traj = config.data.n_traj if n_traj is None else n_traj
-    n_frames = config.data.n_frames if n_frames is None else n_frames
-    chunk = min(config.data.shard_traj if chunk is None else chunk, n_traj)
-    for name, v in (("n_traj", n_traj), ("n_frames", n_frames), ("chunk", chunk)):
-        if not isinstance(v, int) or isinstance(v, bool) or v < 1:
-            raise ValueError(f"{name}={v!r} is invalid; expected an integer >= 1")
-    writer = TrajectoryWriter(out, config, overwrite=overwrite)
-    key = jax.random.PRNGKey(seed)
-    n_chunks = -(-n_traj // chunk)
-    with tqdm(total=n_traj, unit="traj", desc="simulate", disable=not progress) as bar:
-        for k in range(n_chunks):
-            traj = simulate(jax.random.fold_in(key, k), config.sim, chunk, n_frames,
-                            on_failure="ignore")
-            take = min(chunk, n_traj - k * chunk)
-            if take < chunk:
-                traj = traj._replace(**{f: getattr(traj, f)[:take]
-                                        for f in traj._fields if f != "time"})
-            writer.write(jax.device_get(traj))
-            bar.update(take)
-    path = writer.close(seed=seed, chunk_traj=chunk)
-    from contactjax.sim.io import read_manifest
-
-    s = read_manifest(out)["summary"]
-    if s["ok"] < s["total"]:
-        print(f"contactjax: warning: {s['total'] - s['ok']} of {s['total']} trajectories flagged "
-              f"(nan={s['nan']}, blowup={s['blowup']}, off_table={s['off_table']}); kept with "
-              "their status in the dataset", file=sys.stderr)
-    return path
-
-
 def _cmd_generate(args) -> int:
-    config = _load_config(args)
-    path = generate(config, args.out, n_traj=args.n_traj, n_frames=args.n_frames, seed=args.seed,
-                    chunk=args.chunk, overwrite=args.overwrite, progress=not args.no_progress)
-    from contactjax.sim.io import read_manifest
+    import dataclasses
+    import warnings
 
-    m = read_manifest(path.parent)
-    print(f"wrote {m['n_traj']} trajectories x {m['n_frames']} frames to {path.parent} "
-          f"({len(m['chunks'])} chunks; contact in {m['contact_fraction']:.1%} of frames)")
+    from contactjax.data import generate_dataset
+
+    config = _load_config(args)
+    changes = {k: v for k, v in (("n_traj", args.n_traj), ("n_frames", args.n_frames),
+                                 ("seed", args.seed), ("shard_traj", args.chunk))
+               if v is not None}
+    if changes:
+        config = config.replace(data=dataclasses.replace(config.data, **changes))
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        m = generate_dataset(config, args.out, preview=args.preview, resume=not args.no_resume,
+                             progress=not args.no_progress)
+    for w in caught:
+        print(f"contactjax: warning: {w.message}", file=sys.stderr)
+    c = m["train_counts"]
+    print(f"wrote {c['n_traj']} training + {m['eval_counts']['n_traj']} held-out trajectories x "
+          f"{config.data.n_frames} frames ({config.render.width}x{config.render.height}) to "
+          f"{args.out}; {c['n_excluded']} flagged by the sim; object visible in "
+          f"{c['visible_fraction']:.1%} of frames"
+          + ("; preview.png, preview.gif" if args.preview else ""))
     return 0
 
 

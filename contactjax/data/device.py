@@ -53,15 +53,13 @@ def record_chunk(key: PRNGKey, config: Config, n: int) -> dict[str, Array]:
       (status: [n]); flows in pixels per frame interval.
     """
     from contactjax.render.labels import render_trajectories
-    from contactjax.sim import rollout as _sim_rollout
     from contactjax.sim.rollout import rollout, sample_batch
 
     t = config.data.n_frames
-    # The scenes (and sim's cached programs, whose constants are jnp arrays) are built eagerly
-    # even when called under tracing, so no tracer ends up in a cache.
+    # The render scene is built eagerly even when called under tracing, so no tracer ends up
+    # in its cache (sim's programs guard themselves the same way).
     with jax.ensure_compile_time_eval():
         _, rscene = _scenes(config)
-        _sim_rollout._programs(config.sim, t)
     # sim.rollout.simulate = sample_batch + rollout + a host check of status; the host check
     # cannot run under tracing, so the two traceable parts are called and status is kept.
     traj = rollout(config.sim, sample_batch(key, config.sim, n, t), t)

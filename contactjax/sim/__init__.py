@@ -2,7 +2,7 @@
 
 Modules: `scene` (build_scene, Scene, GeomInfo: the MJCF builder and the sim -> render contract),
 `controls` (OU and scripted approach-and-push control plans), `rollout` (simulate, Trajectories,
-status flags, the force/torque contact label), `io` (npz chunks + manifest on disk).
+status flags, the force/torque contact label). Datasets on disk are `contactjax.data`'s.
 Import the modules directly (`from contactjax.sim.rollout import simulate`); this package file
 imports nothing so that `contactjax.sim.scene` stays light for the renderer.
 """

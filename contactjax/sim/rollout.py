@@ -542,7 +542,14 @@ def _programs(config, n_frames: int):
     """(scene, static, jitted sampler, jitted rollout, mjx model) for a config.
 
     Cached per (config, n_frames); the batch size picks the compiled program inside each jit.
+    Built under `ensure_compile_time_eval`, so a first call from inside a trace (e.g. the
+    on-device data pool under jit) caches concrete arrays, never tracers.
     """
+    with jax.ensure_compile_time_eval():
+        return _build_programs(config, n_frames)
+
+
+def _build_programs(config, n_frames: int):
     scene = build_scene(config)
     st = _static(scene)
     root_ids = np.asarray(scene.model.body_rootid)

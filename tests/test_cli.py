@@ -1,0 +1,69 @@
+"""`contactjax` command line: generate writes a verified dataset; bad arguments give one line."""
+
+import json
+
+import numpy as np
+import pytest
+
+from contactjax import cli
+from contactjax.config import Config, DataConfig, RenderConfig
+from contactjax.data import shards
+
+# The same tiny configuration as tests/data/test_data_real.py: one compiled sim + render program.
+CFG = Config(data=DataConfig(n_traj=2, n_frames=12, K=3, H=2, stride=2, batch_size=4,
+                             shard_traj=2, eval_traj=1),
+             render=RenderConfig(width=16, height=16, chunk=64))
+
+
+@pytest.fixture(scope="module")
+def generated(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("cli")
+    cfg_file = tmp / "tiny.json"
+    CFG.save(cfg_file)
+    out = tmp / "data"
+    rc = cli.main(["generate", "--config", str(cfg_file), "--out", str(out), "--preview",
+                   "--no-progress"])
+    assert rc == 0
+    return cfg_file, out
+
+
+def test_generate_writes_a_verified_dataset_with_previews(generated, capsys):
+    cfg_file, out = generated
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert manifest["complete"]
+    assert Config.from_json(json.dumps(manifest["config"])) == CFG
+    assert (out / "preview.png").stat().st_size > 0 and (out / "preview.gif").stat().st_size > 0
+    rec = shards.open_dataset(out, CFG).read(0)
+    assert rec["rgb"].shape == (2, 12, 16, 16, 3)
+    # The written controls are the simulated ones: always inside the actuator range.
+    assert np.abs(rec["ctrl"]).max() <= 1.0
+    # Running again resumes: nothing is regenerated and the files are unchanged.
+    before = {p.name: p.read_bytes() for p in out.glob("*.npz")}
+    assert cli.main(["generate", "--config", str(cfg_file), "--out", str(out),
+                     "--no-progress"]) == 0
+    assert {p.name: p.read_bytes() for p in out.glob("*.npz")} == before
+    assert "wrote 2 training + 1 held-out" in capsys.readouterr().out
+
+
+def _one_line_error(capsys, argv):
+    rc = cli.main(argv)
+    err = capsys.readouterr().err.strip()
+    assert rc == cli.EXIT_USAGE
+    assert err.startswith("contactjax: error:") and "\n" not in err and "Traceback" not in err
+    return err
+
+
+def test_bad_arguments_give_one_line_errors(capsys, tmp_path, generated):
+    _, out = generated
+    assert "preset" in _one_line_error(capsys, ["generate", "--preset", "huge", "--out", "x"])
+    assert "--out" in _one_line_error(capsys, ["generate"])
+    assert "positive" in _one_line_error(capsys, ["generate", "--out", "x", "--n-traj", "0"])
+    assert "no such file" in _one_line_error(
+        capsys, ["generate", "--out", "x", "--config", str(tmp_path / "none.json")])
+    bad = tmp_path / "bad.json"
+    bad.write_text(json.dumps({"sim": {"timestep": -1.0}}))
+    assert "timestep" in _one_line_error(capsys, ["generate", "--out", "x", "--config", str(bad)])
+    # A directory holding another configuration's dataset is refused, not mixed.
+    assert "n_frames" in _one_line_error(
+        capsys, ["generate", "--preset", "quick", "--out", str(out)])
+    assert "invalid choice" in _one_line_error(capsys, ["frobnicate"])
