@@ -176,7 +176,7 @@ def integrate(vf: VF, y0: PyTree, ts: Array, args: Any, opts: Options, *,
             save_theta=jnp.zeros((n,), dtype), n_accepted=jnp.zeros((), jnp.int32))
     i32 = jnp.int32
     s0 = _State(
-        t=t0, y=y0, f=f0, h=h0.astype(dtype), prev_err=jnp.asarray(1e-4, dtype),
+        t=t0, y=y0, f=f0, h=h0.astype(dtype), prev_err=jnp.asarray(1.0, dtype),
         rejected_last=jnp.array(False), seg=seg0, next_i=jnp.ones((), i32), ys=ys0,
         done=status0 != SUCCESS, status=status0,
         stats=Stats(jnp.zeros((), i32), jnp.zeros((), i32), jnp.zeros((), i32),

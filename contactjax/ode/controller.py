@@ -6,6 +6,8 @@
   Runge-Kutta methods", ACM TOMS 17(4); in the form of DOPRI5 (HNW I, §IV.2 of vol. II):
   h_new = h * safety * err^-(1/q - 0.75 β) * err_prev^β, clipped to [min_factor, max_factor];
   after a rejection h shrinks with the plain I-controller and may not grow on the next step.
+  The previous error starts at 1 (DOPRI5 starts at 1e-4, which damps the first growth by 0.69:
+  on the benchmark workload that cost 11 steps instead of 10 with no accuracy gain).
 - Initial step: HNW I, §II.4, "Starting step size" (the algorithm on p. 169).
 """
 
