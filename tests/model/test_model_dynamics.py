@@ -1,6 +1,7 @@
 """Dynamics (eq. 11), classifier, black box: against an independent numpy MLP, counts, gradients."""
 
 import dataclasses
+import math
 
 import jax
 import jax.numpy as jnp
@@ -25,7 +26,7 @@ def _np_mlp(p, x):
 
 
 def _n_leaves(tree):
-    return sum(int(np.size(v)) for v in jax.tree_util.tree_leaves(tree))
+    return sum(math.prod(v.shape) for v in jax.tree_util.tree_leaves(tree))
 
 
 @pytest.fixture(scope="module")
@@ -93,8 +94,10 @@ def test_blackbox_matches_numpy_and_broadcasts_u(setup):
                                  ModelConfig(latent_dim=16, mlp_width=128, mlp_depth=3)])
 def test_param_counts_match_and_blackbox_is_matched(cfg):
     counts = dynamics.param_counts(cfg)
-    res = dynamics.init_dynamics(jax.random.PRNGKey(0), dataclasses.replace(cfg, kind="residual"))
-    bb = dynamics.init_dynamics(jax.random.PRNGKey(0), dataclasses.replace(cfg, kind="blackbox"))
+    shapes = lambda c: jax.eval_shape(lambda k: dynamics.init_dynamics(k, c),
+                                      jax.random.PRNGKey(0))
+    res = shapes(dataclasses.replace(cfg, kind="residual"))
+    bb = shapes(dataclasses.replace(cfg, kind="blackbox"))
     assert _n_leaves(res) == counts["residual_vector_field"]
     assert _n_leaves(res["classifier"]) == counts["classifier"]
     assert _n_leaves(bb["f"]) == counts["blackbox_vector_field"]
