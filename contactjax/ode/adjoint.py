@@ -3,8 +3,9 @@
 - "checkpoint": the adaptive checkpoint adjoint (ACA; Zhuang et al. 2020, "Adaptive Checkpoint
   Adjoint Method for Gradient Estimation in Neural ODE", ICML). The forward `while_loop` stores
   the state at the start of every accepted step (at most max_steps of them); the backward
-  `while_loop` walks those steps in reverse, recomputes each one and pulls the cotangent through it
-  with `jax.vjp`. The gradient is the exact gradient of the discrete solution with the accepted
+  `while_loop` walks those steps in reverse, recomputes each one (6 stages: the FSAL stage's
+  cotangent rides with the next step's first stage) and pulls the cotangent through it with
+  `jax.vjp`. The gradient is the exact gradient of the discrete solution with the accepted
   step sizes held constant (the controller's decisions are not differentiated). Memory:
   max_steps x state.
 - "backsolve": the continuous adjoint (Pontryagin; Chen et al. 2018, "Neural Ordinary
@@ -78,39 +79,64 @@ def solve_checkpoint(vf: VF, y0: PyTree, ts: jax.Array, args: Any, opts: Options
         return sol
 
     def fwd(y0, ts, d):
-        sol, _, rec = integrate(vf_parts, y0, ts, d, opts, record=True)
-        return sol, (rec, ts, d, sol.status)
+        sol, y_end, rec = integrate(vf_parts, y0, ts, d, opts, record=True)
+        return sol, (rec, ts, d, y_end, sol.t_final)
 
     def bwd(res, cot):
-        rec, ts, d, status = res
+        rec, ts, d, y_end, t_end = res
         ybar = cot.ys
         b = tab.b
+        s = len(tab.c)
+        dtype = rec.h.dtype
+
+        def save_weights(k):
+            """Masks and dense weights of the save times interpolated in accepted step k."""
+            m = ((rec.save_step == k) & (k >= 0)).astype(dtype)  # [N]
+            return m, dense_weights(rec.save_theta) * m[:, None]  # [N, 7]
+
+        def cot_last_stage(k):
+            """h_k Σ_i w_7(θ_i) ȳ_i: the cotangent of step k's FSAL stage k_7 = f(y_{k+1})."""
+            _, w = save_weights(k)
+            h = jnp.where(k >= 0, rec.h[jnp.maximum(k, 0)], 0.0)
+            return jax.tree.map(lambda yb: h * jnp.tensordot(w[:, s - 1].astype(yb.dtype), yb, 1),
+                                ybar)
+
+        # k_7 of step k is k_1 of step k+1 (FSAL), so its cotangent is pulled through with step
+        # k+1's k_1 and the backward recomputes 6 stages, not 7. In land mode w_7(1) = b_7 = 0.
+        # The last step's k_7 = f(y_end) gets one vjp here.
+        dense = not opts.land
+        last = rec.n_accepted - 1
+        if dense:
+            _, vjp_end = jax.vjp(
+                lambda y, dd: vf_parts(y, t_end, rec.seg[jnp.maximum(last, 0)], dd), y_end, d)
+            a0, g0 = vjp_end(cot_last_stage(last))
+        else:
+            a0 = jax.tree.map(jnp.zeros_like, y0_like(ybar))
+            g0 = jax.tree.map(jnp.zeros_like, d)
 
         def body(c):
             k, a, g = c
             t_k, h_k, seg_k = rec.t[k], rec.h[k], rec.seg[k]
             y_k = jax.tree.map(lambda buf: buf[k], rec.y)
-            m = (rec.save_step == k).astype(rec.h.dtype)  # [N]
-            w = dense_weights(rec.save_theta) * m[:, None]  # [N, 7]
+            m, w = save_weights(k)
             big_a = jax.tree.map(lambda yb: jnp.tensordot(m.astype(yb.dtype), yb, 1), ybar)
             big_c = jax.tree.map(lambda yb: jnp.tensordot(w.T.astype(yb.dtype), yb, 1), ybar)
 
             def stages(y, dd):
                 fn = lambda yy, tt: vf_parts(yy, tt, seg_k, dd)  # noqa: E731
-                ks = rk_stages(fn, t_k, y, fn(y, t_k), h_k, tab)
-                return ks
+                return rk_stages(fn, t_k, y, fn(y, t_k), h_k, tab, n_stages=s - 1)
 
             _, vjp = jax.vjp(stages, y_k, d)
             cot_ks = [jax.tree.map(lambda a_, c_, j=j: (h_k * (b[j] * a_ + c_[j])).astype(a_.dtype),
-                                   a, big_c) for j in range(len(tab.c))]
+                                   a, big_c) for j in range(s - 1)]
+            if dense:
+                cot_ks[0] = jax.tree.map(jnp.add, cot_ks[0], cot_last_stage(k - 1))
             dy, dd = vjp(cot_ks)
             a = jax.tree.map(lambda a_, x, z: a_ + x + z, a, big_a, dy)
             g = jax.tree.map(lambda g_, z: g_ + z, g, dd)
             return k - 1, a, g
 
-        a0 = jax.tree.map(jnp.zeros_like, y0_like(ybar))
-        g0 = jax.tree.map(jnp.zeros_like, d)
-        _, a, g = lax.while_loop(lambda c: c[0] >= 0, body, (rec.n_accepted - 1, a0, g0))
+        _, a, g = lax.while_loop(lambda c: c[0] >= 0, body, (last, a0, g0))
         a = jax.tree.map(lambda a_, yb: a_ + yb[0], a, ybar)
         return a, jnp.zeros_like(ts), g
 
