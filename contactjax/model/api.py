@@ -374,7 +374,10 @@ def rollout(model: Model, x0: ArrayLike, controls: ArrayLike, ts: ArrayLike, *,
       x0: [B, 2d] or [2d] latents at ts[0].
       controls: [B, N-1, control_dim] or [N-1, control_dim], controls[..., j, :] held on
         [ts[j], ts[j+1]) (u in [-1, 1] as in the simulator).
-      ts: [N] strictly increasing times in seconds (e.g. arange(N) * stride * frame_dt).
+      ts: [N] strictly increasing times in seconds. The simulator holds a control for one
+        frame interval (SimConfig.frame_dt), so to replay recorded controls use
+        ts = t0 + arange(N) * frame_dt and take every DataConfig.stride-th output as the
+        training window times (as `loss_terms` does).
       hard_gate: gate the residual with 1{ĉ > 0.5} (evaluation); None: ModelConfig.hard_gate.
 
     Returns:
