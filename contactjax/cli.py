@@ -2,6 +2,9 @@
 
     contactjax generate --preset quick --out DIR [--config FILE] [--n-traj N] [--n-frames T]
                         [--seed S] [--chunk C] [--preview] [--no-resume]
+    contactjax train --preset quick|paper [--model residual|blackbox] [--sweep seeds=5 lr=...]
+    contactjax evaluate RUN_DIR [RUN_DIR ...] [--out DIR]
+    contactjax run --preset quick|paper [--out DIR]     (the main job)
     contactjax bench [--only sim,render,...] [--out FILE] [--size small|full]
 
 Bad arguments print one line `contactjax: error: ...` and exit with status 2; no traceback.
@@ -29,28 +32,10 @@ class _UsageError(Exception):
     pass
 
 
-def _positive_int(text: str) -> int:
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
-    if v < 1:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {v}")
-    return v
-
-
-def _seed(text: str) -> int:
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected an integer seed, got {text!r}") from None
-    if not 0 <= v < 2**31:
-        raise argparse.ArgumentTypeError(f"expected a seed in [0, 2^31), got {v}")
-    return v
-
-
 def build_parser() -> argparse.ArgumentParser:
     from contactjax.config import PRESETS
+    from contactjax.train.commands import positive_int as _positive_int
+    from contactjax.train.commands import seed_int as _seed
 
     p = _Parser(prog="contactjax", description=__doc__.split("\n")[0])
     sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
@@ -65,7 +50,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="training trajectories (default: the config's data.n_traj)")
     g.add_argument("--n-frames", type=_positive_int, default=None,
                    help="frames per trajectory (default: the config's data.n_frames)")
-    g.add_argument("--seed", type=_seed, default=None,
+    g.add_argument("--seed", type=_seed, default=None, dest="data_seed",
                    help="dataset seed (default: the config's data.seed)")
     g.add_argument("--chunk", type=_positive_int, default=None,
                    help="trajectories per shard (default: the config's data.shard_traj)")
@@ -74,6 +59,16 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--no-resume", action="store_true",
                    help="regenerate every shard instead of keeping complete ones")
     g.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+    from contactjax.eval.commands import add_evaluate_arguments
+    from contactjax.train.commands import add_run_arguments, add_train_arguments
+
+    add_train_arguments(sub.add_parser(
+        "train", help="train the residual model or the black-box baseline, or a vmapped sweep"))
+    add_evaluate_arguments(sub.add_parser(
+        "evaluate", help="evaluate trained runs: errors vs horizon, baselines, report"))
+    add_run_arguments(sub.add_parser(
+        "run", help="the main job: generate, train both models, evaluate, report"))
 
     b = sub.add_parser("bench", help="run the benchmarks (benchmarks/bench_*.py)")
     b.add_argument("--only", default=None,
@@ -85,16 +80,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _load_config(args) -> Any:
-    from contactjax.config import Config, preset
+    from contactjax.train.commands import load_config
 
-    if args.config is not None:
-        if not args.config.is_file():
-            raise ValueError(f"--config: no such file {str(args.config)!r}")
-        try:
-            return Config.load(args.config)
-        except (ValueError, TypeError) as e:
-            raise ValueError(f"--config {str(args.config)!r}: {e}") from e
-    return preset(args.preset)
+    return load_config(args)
 
 
 def _cmd_generate(args) -> int:
@@ -105,7 +93,7 @@ def _cmd_generate(args) -> int:
 
     config = _load_config(args)
     changes = {k: v for k, v in (("n_traj", args.n_traj), ("n_frames", args.n_frames),
-                                 ("seed", args.seed), ("shard_traj", args.chunk))
+                                 ("seed", args.data_seed), ("shard_traj", args.chunk))
                if v is not None}
     if changes:
         config = config.replace(data=dataclasses.replace(config.data, **changes))
@@ -143,6 +131,18 @@ def main(argv: Sequence[str] | None = None) -> int:
             return _cmd_generate(args)
         if args.command == "bench":
             return _cmd_bench(args)
+        if args.command == "train":
+            from contactjax.train.commands import train_command
+
+            return train_command(args)
+        if args.command == "run":
+            from contactjax.train.commands import run_command
+
+            return run_command(args)
+        if args.command == "evaluate":
+            from contactjax.eval.commands import evaluate_command
+
+            return evaluate_command(args)
     except _UsageError as e:
         print(f"contactjax: error: {e}", file=sys.stderr)
         return EXIT_USAGE
