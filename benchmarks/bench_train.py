@@ -12,7 +12,8 @@ per rollout in the timed calls: it grows as the dynamics are learnt, so later tr
 slower), train_min (projected wall time of TrainConfig.steps: compile + steps x step time).
 
     python benchmarks/bench_train.py [--size small|full] [--out FILE] [--device auto|cpu|gpu]
-        [--steps-per-call N] [--repeats N] [--batch-size B] [--H H] [--sweep-runs R]
+        [--steps-per-call N] [--repeats N] [--batch-size B] [--H H] [--hw PIXELS]
+        [--sweep-runs R] [--models residual,blackbox] [--fuse auto|yes|no]
 
 small = the quick preset (CPU); full = the paper preset (one GPU).
 """
@@ -31,7 +32,8 @@ if __package__ in (None, ""):  # run as a script: make the repository root impor
 
 from benchmarks import _common as C
 
-COLUMNS = ["model", "runs", "batch", "K", "H", "hw", "steps_per_call", "trace_s", "compile_s",
+COLUMNS = ["model", "runs", "batch", "K", "H", "hw", "steps_per_call", "fused", "trace_s",
+           "compile_s",
            "step_ms", "windows_per_s", "ode_steps", "steps", "train_min"]
 DEFAULTS = {"small": dict(preset="quick", steps_per_call=5, repeats=3, sweep_runs=2),
             "full": dict(preset="paper", steps_per_call=20, repeats=3, sweep_runs=0)}
@@ -82,8 +84,12 @@ def synthetic_pool(key: Any, n_traj: int, config: Any) -> Any:
 
 
 def measure(config: Any, kind: str, steps_per_call: int, repeats: int, runs: int = 1,
-            n_traj: int = 64) -> dict[str, Any]:
-    """Compile and time the fused train call of `config` with the model `kind`."""
+            n_traj: int = 64, fuse: bool | None = None) -> dict[str, Any]:
+    """Compile and time the train call of `config` with the model `kind`.
+
+    fuse: one lax.scan of steps_per_call steps per program (default: engine.fuse_default(),
+    i.e. on accelerators), else a one-step program run steps_per_call times (as the trainer).
+    """
     import jax
     import jax.numpy as jnp
 
@@ -97,7 +103,9 @@ def measure(config: Any, kind: str, steps_per_call: int, repeats: int, runs: int
     cfgs = [cfg.replace(train=dataclasses.replace(cfg.train, lr=cfg.train.lr * 0.5 ** i,
                                                   seed=i)) for i in range(runs)]
     state = trainer.fresh_state(task, opt, cfgs, sweep)
-    call = engine.make_call(task, opt, steps_per_call)
+    fuse = engine.fuse_default() if fuse is None else fuse
+    inner = steps_per_call if fuse else 1
+    call = engine.make_call(task, opt, inner)
     if sweep:
         call = jax.vmap(call, in_axes=(0, None, None, None))
     total = jnp.asarray(cfg.train.steps, jnp.int32)
@@ -113,14 +121,16 @@ def measure(config: Any, kind: str, steps_per_call: int, repeats: int, runs: int
     times, ode = [], []
     for _ in range(repeats):
         t0 = time.perf_counter()
-        state, m = compiled(state, pool, None, total)
+        for _ in range(steps_per_call // inner):
+            state, m = compiled(state, pool, None, total)
         m = jax.device_get(m)
         times.append(time.perf_counter() - t0)
         ode.append(float(jax.numpy.mean(m["ode_steps"])))
     step_s = statistics.median(times) / steps_per_call
     d = cfg.data
     return {"model": kind, "runs": runs, "batch": d.batch_size, "K": d.K, "H": d.H,
-            "hw": cfg.render.height, "steps_per_call": steps_per_call, "trace_s": trace_s,
+            "hw": cfg.render.height, "steps_per_call": steps_per_call, "fused": fuse,
+            "trace_s": trace_s,
             "compile_s": compile_s, "step_ms": 1e3 * step_s,
             "windows_per_s": runs * d.batch_size / step_s, "ode_steps": statistics.median(ode),
             "steps": cfg.train.steps,
@@ -135,9 +145,12 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     p.add_argument("--repeats", type=int, default=None)
     p.add_argument("--batch-size", type=int, default=None, help="override DataConfig.batch_size")
     p.add_argument("--H", type=int, default=None, help="override DataConfig.H")
+    p.add_argument("--hw", type=int, default=None, help="override the image size (square)")
     p.add_argument("--sweep-runs", type=int, default=None,
                    help="also time a vmapped sweep of this many residual runs (0: none)")
     p.add_argument("--models", default="residual,blackbox")
+    p.add_argument("--fuse", choices=("auto", "yes", "no"), default="auto",
+                   help="steps of a call in one lax.scan (auto: on accelerators only)")
     args = p.parse_args(argv)
     import jax
 
@@ -154,15 +167,18 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         data = dataclasses.replace(cfg.data, **data_changes)
         need = (data.K - 1 + data.H) * data.stride + 1
         cfg = cfg.replace(data=dataclasses.replace(data, n_frames=max(data.n_frames, need)))
+    if args.hw is not None:
+        cfg = cfg.replace(render=dataclasses.replace(cfg.render, width=args.hw, height=args.hw))
     spc = args.steps_per_call or dflt["steps_per_call"]
     repeats = args.repeats or dflt["repeats"]
     sweep_runs = dflt["sweep_runs"] if args.sweep_runs is None else args.sweep_runs
+    fuse = None if args.fuse == "auto" else args.fuse == "yes"
     rows = []
     for kind in args.models.split(","):
-        rows.append(measure(cfg, kind, spc, repeats))
+        rows.append(measure(cfg, kind, spc, repeats, fuse=fuse))
         print(C.table(rows[-1:], COLUMNS), flush=True)
     if sweep_runs > 1:
-        rows.append(measure(cfg, "residual", spc, repeats, runs=sweep_runs))
+        rows.append(measure(cfg, "residual", spc, repeats, runs=sweep_runs, fuse=fuse))
         print(C.table(rows[-1:], COLUMNS), flush=True)
     return C.report(f"train: fused train calls ({dflt['preset']} preset shapes)", rows,
                     args.out, columns=COLUMNS + ["peak_mem_gb"], notes=[

@@ -129,41 +129,39 @@ def _weighted_total(terms: dict[str, Array], weights: dict[str, Array],
 
 def _train_step(task: Task, optimizer: Any, state: TrainState, data: Any, batch: Any,
                 total_steps: Array) -> tuple[TrainState, dict[str, Array]]:
-    """One optimisation step (or a no-op once state.step >= total_steps)."""
+    """One optimisation step; a no-op (state unchanged, metrics inactive) once
+    state.step >= total_steps.
+
+    The step is always computed and discarded when inactive (only the last call of a run has
+    inactive steps): a `lax.cond` around it made the whole step ~8x slower on XLA:CPU.
+    """
     names = task.term_names
+    b = batch if task.sample is None else task.sample(
+        data, jax.random.fold_in(state.key, state.step))
 
-    def do(state):
-        b = batch if task.sample is None else task.sample(
-            data, jax.random.fold_in(state.key, state.step))
+    def objective(params):
+        terms = task.loss_terms(params, b)
+        return _weighted_total(terms, state.weights, names), terms
 
-        def objective(params):
-            terms = task.loss_terms(params, b)
-            return _weighted_total(terms, state.weights, names), terms
-
-        (total, terms), grads = jax.value_and_grad(objective, has_aux=True)(state.params)
-        new_params, new_opt, info = optimizer.update(grads, state.opt_state, state.params)
-        # The optimizer skips non-finite gradients itself; this also catches a non-finite loss
-        # with finite gradients and a non-finite update, and keeps the counters in one place.
-        ok = (jnp.isfinite(total) & jnp.isfinite(info.grad_norm) & ~info.skipped
-              & tree_all_finite(new_params))
-        keep = lambda new, old: jax.tree_util.tree_map(
-            lambda a, b: jnp.where(ok, a, b), new, old)
-        new_state = state._replace(
-            params=keep(new_params, state.params), opt_state=keep(new_opt, state.opt_state),
-            step=state.step + 1, skipped=state.skipped + (~ok).astype(jnp.int32),
-            streak=jnp.where(ok, 0, state.streak + 1).astype(jnp.int32))
-        m = {k: terms[k].astype(jnp.float32) for k in (*names, *task.aux_names)}
-        m.update(loss=total.astype(jnp.float32), grad_norm=info.grad_norm.astype(jnp.float32),
-                 lr=info.lr.astype(jnp.float32), ok=ok, active=jnp.asarray(True))
-        return new_state, m
-
-    def idle(state):
-        m = {k: jnp.zeros((), jnp.float32)
-             for k in (*names, *task.aux_names, "loss", "grad_norm", "lr")}
-        m.update(ok=jnp.asarray(False), active=jnp.asarray(False))
-        return state, m
-
-    return jax.lax.cond(state.step < total_steps, do, idle, state)
+    (total, terms), grads = jax.value_and_grad(objective, has_aux=True)(state.params)
+    new_params, new_opt, info = optimizer.update(grads, state.opt_state, state.params)
+    active = state.step < total_steps
+    # The optimizer skips non-finite gradients itself; this also catches a non-finite loss
+    # with finite gradients and a non-finite update, and keeps the counters in one place.
+    ok = (jnp.isfinite(total) & jnp.isfinite(info.grad_norm) & ~info.skipped
+          & tree_all_finite(new_params))
+    take = ok & active
+    keep = lambda new, old: jax.tree_util.tree_map(lambda a, b: jnp.where(take, a, b), new, old)
+    bad = (active & ~ok).astype(jnp.int32)
+    new_state = state._replace(
+        params=keep(new_params, state.params), opt_state=keep(new_opt, state.opt_state),
+        step=state.step + active.astype(jnp.int32), skipped=state.skipped + bad,
+        streak=jnp.where(active, jnp.where(ok, 0, state.streak + 1), state.streak
+                         ).astype(jnp.int32))
+    m = {k: terms[k].astype(jnp.float32) for k in (*names, *task.aux_names)}
+    m.update(loss=total.astype(jnp.float32), grad_norm=info.grad_norm.astype(jnp.float32),
+             lr=info.lr.astype(jnp.float32), ok=take, active=active)
+    return new_state, m
 
 
 def _reduce_call(ms: dict[str, Array], names: Sequence[str]) -> dict[str, Array]:
@@ -183,24 +181,69 @@ def _reduce_call(ms: dict[str, Array], names: Sequence[str]) -> dict[str, Array]
     last = jnp.maximum(n_active - 1, 0)
     out["lr"] = ms["lr"][last]
     out["steps"] = n_active
+    out["n_ok"] = n_ok.astype(jnp.int32)
     out["skipped"] = jnp.sum((active & ~ms["ok"]).astype(jnp.int32))
     return out
 
 
-def make_call(task: Task, optimizer: Any, n_steps: int) -> Callable:
-    """The un-jitted fused call (state, data, xs, total_steps) -> (state, metrics).
+def _combine_host(parts: list[dict[str, Any]], names: Sequence[str]) -> dict[str, Any]:
+    """Merges the reduced metrics of consecutive programs (numpy; any leading run axis)."""
+    if len(parts) == 1:
+        return parts[0]
+    n_ok = np.stack([np.asarray(p["n_ok"]) for p in parts])  # [P, ...]
+    total_ok = n_ok.sum(0)
+    out: dict[str, Any] = {}
+    for k in (*names, "loss", "grad_norm"):
+        v = np.stack([np.where(np.asarray(p["n_ok"]) > 0, np.asarray(p[k]), 0.0)
+                      for p in parts])
+        with np.errstate(invalid="ignore", divide="ignore"):
+            out[k] = np.where(total_ok > 0, (v * n_ok).sum(0) / np.maximum(total_ok, 1),
+                              np.nan).astype(np.float32)
+    steps = np.stack([np.asarray(p["steps"]) for p in parts])
+    lrs = np.stack([np.asarray(p["lr"]) for p in parts])
+    # lr of the last program that took a step
+    last = np.where(steps > 0, np.arange(len(parts)).reshape((-1,) + (1,) * (steps.ndim - 1)),
+                    -1).max(0)
+    out["lr"] = np.take_along_axis(lrs, np.maximum(last, 0)[None], 0)[0]
+    out["steps"] = steps.sum(0)
+    out["n_ok"] = total_ok
+    out["skipped"] = np.stack([np.asarray(p["skipped"]) for p in parts]).sum(0)
+    return out
 
-    `xs` is None for on-device sampling, else a stacked batch [n_steps, ...]. Steps at or beyond
+
+def make_call(task: Task, optimizer: Any, n_steps: int) -> Callable:
+    """The un-jitted call (state, data, xs, total_steps) -> (state, reduced metrics).
+
+    `n_steps` steps are fused with `lax.scan` (n_steps == 1: a plain step, no loop); `xs` is
+    None for on-device sampling, else a stacked batch [n_steps, ...]. Steps at or beyond
     `total_steps` are no-ops, so one compiled program serves every call, the last one included.
     """
+    names = (*task.term_names, *task.aux_names)
+
     def call(state, data, xs, total_steps):
+        if n_steps == 1:
+            x = None if xs is None else jax.tree_util.tree_map(lambda a: a[0], xs)
+            state, m = _train_step(task, optimizer, state, data, x, total_steps)
+            return state, _reduce_call(jax.tree_util.tree_map(lambda a: a[None], m), names)
+
         def body(s, x):
             return _train_step(task, optimizer, s, data, x, total_steps)
 
         state, ms = jax.lax.scan(body, state, xs, length=n_steps)
-        return state, _reduce_call(ms, (*task.term_names, *task.aux_names))
+        return state, _reduce_call(ms, names)
 
     return call
+
+
+def fuse_default() -> bool:
+    """Whether to fuse steps_per_call steps into one lax.scan on this backend.
+
+    On XLA:CPU (jax 0.10) a train step inside a rolled while loop ran ~14x slower than the same
+    step on its own (measured with the quick preset's model at 32x32, see benchmarks/
+    bench_train.py), so on CPU each program is one step and the host loops; on accelerators the
+    scan saves the per-step dispatch.
+    """
+    return jax.default_backend() != "cpu"
 
 
 def make_eval(task: Task) -> Callable:
@@ -340,7 +383,8 @@ def fit(task: Task, optimizer: Any, state: TrainState, data: Any, *, run_dirs: S
         stream: Callable[[int], Iterator[Any]] | None = None, sweep: bool = False,
         max_streak: int = 20, progress: bool = True,
         callback: Callable[[dict[str, Any]], None] | None = None,
-        stop: StopFlag | None = None) -> tuple[TrainState, list[RunResult]]:
+        stop: StopFlag | None = None, fuse: bool | None = None
+        ) -> tuple[TrainState, list[RunResult]]:
     """Trains `state` to `total_steps` in fused calls; logs, evaluates, checkpoints.
 
     Args:
@@ -365,6 +409,9 @@ def fit(task: Task, optimizer: Any, state: TrainState, data: Any, *, run_dirs: S
       callback: called with each train record (the first run's) after its call; it may raise to
         abort (the tests use it to simulate a crash).
       stop: a StopFlag to watch (SIGINT/SIGTERM are routed to it while fitting).
+      fuse: run the steps_per_call steps of a call as one lax.scan program (default:
+        `fuse_default()`, i.e. on accelerators); otherwise the host runs a one-step program
+        steps_per_call times per call (same results, same metrics records).
 
     Returns:
       (final state, one RunResult per run).
@@ -377,7 +424,11 @@ def fit(task: Task, optimizer: Any, state: TrainState, data: Any, *, run_dirs: S
         raise ValueError(f"run_dirs: {n_runs} directories given but sweep={sweep}")
     if task.sample is None and stream is None:
         raise ValueError("stream: task.sample is None, so batches must be streamed")
-    call = make_call(task, optimizer, steps_per_call)
+    fuse = fuse_default() if fuse is None else fuse
+    inner = steps_per_call if fuse else 1
+    n_programs = steps_per_call // inner
+    names = (*task.term_names, *task.aux_names)
+    call = make_call(task, optimizer, inner)
     evaluate = make_eval(task)
     if sweep:
         call = jax.vmap(call, in_axes=(0, None, None, None))
@@ -431,8 +482,10 @@ def fit(task: Task, optimizer: Any, state: TrainState, data: Any, *, run_dirs: S
     # ends in a clean checkpoint-and-exit after it.
     with graceful_signals(stop):
         xs = next_xs()
+        x0 = xs if xs is None or n_programs == 1 else jax.tree_util.tree_map(
+            lambda a: a[:inner], xs)
         t0 = time.perf_counter()
-        compiled = call_jit.lower(state, data, xs, total_arr).compile()
+        compiled = call_jit.lower(state, data, x0, total_arr).compile()
         compile_s = time.perf_counter() - t0
         for lg in logs:
             lg.write({"kind": "event", "step": step, "event": "compiled",
@@ -444,8 +497,14 @@ def fit(task: Task, optimizer: Any, state: TrainState, data: Any, *, run_dirs: S
         try:
             while step < total_steps and not stop and any(alive):
                 t_call = time.perf_counter()
-                state, m = compiled(state, data, xs, total_arr)
-                m = to_host(m)
+                parts = []
+                for j in range(n_programs):
+                    xj = xs if n_programs == 1 or xs is None else jax.tree_util.tree_map(
+                        lambda a, j=j: a[j * inner:(j + 1) * inner], xs)
+                    state, mj = compiled(state, data, xj, total_arr)
+                    parts.append(mj)
+                m = _combine_host(to_host(parts), names)
+                m.pop("n_ok")
                 dt = time.perf_counter() - t_call
                 n_done = int(np.asarray(m["steps"]).reshape(-1)[0])
                 step += n_done
@@ -504,6 +563,6 @@ def _fmt(v: float) -> str:
     return f"{v:.3g}" if math.isfinite(v) else str(v)
 
 
-__all__ = ["MetricsLog", "RunResult", "StopFlag", "Task", "TrainState", "fit",
+__all__ = ["MetricsLog", "RunResult", "StopFlag", "Task", "TrainState", "fit", "fuse_default",
            "graceful_signals", "index_run", "init_state", "make_call", "make_eval",
            "read_metrics", "stack_trees", "to_host", "tree_all_finite"]

@@ -123,7 +123,8 @@ def train_task(task: Task, configs: Sequence[Config], run_dirs: Sequence[str | P
                stream: Callable[[int], Iterator[Any]] | None = None, sweep: bool = False,
                resume: bool = True, progress: bool = True,
                callback: Callable[[dict[str, Any]], None] | None = None,
-               stop: StopFlag | None = None) -> tuple[TrainState, list[RunResult]]:
+               stop: StopFlag | None = None, fuse: bool | None = None
+               ) -> tuple[TrainState, list[RunResult]]:
     """Trains `task` for each config (one run, or a vmapped sweep), resuming where possible.
 
     Args:
@@ -137,7 +138,7 @@ def train_task(task: Task, configs: Sequence[Config], run_dirs: Sequence[str | P
       sweep: train the runs as one vmapped program (required when len(configs) > 1).
       resume: continue from existing checkpoints (else an existing checkpoint is an error).
       progress: tqdm bar.
-      callback, stop: see engine.fit.
+      callback, stop, fuse: see engine.fit.
 
     Returns:
       (final state, one RunResult per run).
@@ -182,7 +183,8 @@ def train_task(task: Task, configs: Sequence[Config], run_dirs: Sequence[str | P
         task, optimizer, state, data, run_dirs=run_dirs, total_steps=tc.steps,
         steps_per_call=tc.steps_per_call, checkpoint_every=tc.checkpoint_every,
         eval_every=tc.eval_every, save_checkpoint=save, eval_data=eval_data, stream=stream,
-        sweep=sweep, max_streak=tc.nan_patience, progress=progress, callback=callback, stop=stop)
+        sweep=sweep, max_streak=tc.nan_patience, progress=progress, callback=callback, stop=stop,
+        fuse=fuse)
 
 
 def raise_if_diverged(results: Sequence[RunResult]) -> None:
