@@ -17,6 +17,11 @@ What cannot (`NOT_SWEEPABLE`): anything that changes array shapes or the compile
   step budget, steps, steps_per_call and warmup_steps (the schedule's shape is static).
   Run one sweep per value of those instead.
 
+Cost: vmapping over convolution weights turns each conv into a grouped convolution. On a 2-core
+CPU (XLA:CPU, jax 0.10.2, quick preset, 64x64) a 2-run sweep took 8.2 s per step against 1.3 s
+for one run, i.e. 3x slower per run than separate runs: on CPU, prefer separate processes; on
+a GPU measure it (`benchmarks/bench_train.py --sweep-runs R`).
+
 Equality with separate runs: a vmapped run computes the same mathematics as the single run with
 the same settings; XLA may order the batched reductions differently, so results agree to float32
 round-off, not bitwise (tests/train checks this).
