@@ -63,12 +63,14 @@ def build_parser() -> argparse.ArgumentParser:
     from contactjax.eval.commands import add_evaluate_arguments
     from contactjax.train.commands import add_run_arguments, add_train_arguments
 
-    add_train_arguments(sub.add_parser(
+    t = add_train_arguments(sub.add_parser(
         "train", help="train the residual model or the black-box baseline, or a vmapped sweep"))
     add_evaluate_arguments(sub.add_parser(
         "evaluate", help="evaluate trained runs: errors vs horizon, baselines, report"))
-    add_run_arguments(sub.add_parser(
+    r = add_run_arguments(sub.add_parser(
         "run", help="the main job: generate, train both models, evaluate, report"))
+    for q in (t, r):
+        _add_distributed_arguments(q)
 
     b = sub.add_parser("bench", help="run the benchmarks (benchmarks/bench_*.py)")
     b.add_argument("--only", default=None,
@@ -77,6 +79,19 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--size", choices=("small", "full"), default=None,
                    help="problem sizes (default: full on GPU, small on CPU)")
     return p
+
+
+def _add_distributed_arguments(parser: argparse.ArgumentParser) -> None:
+    from contactjax.train.commands import positive_int
+
+    g = parser.add_argument_group(
+        "multi-host", "one process per host (jax.distributed); or set JAX_COORDINATOR_ADDRESS, "
+        "JAX_NUM_PROCESSES and JAX_PROCESS_ID")
+    g.add_argument("--coordinator", default=None, metavar="HOST:PORT",
+                   help="address of process 0's coordination service")
+    g.add_argument("--num-processes", type=positive_int, default=None,
+                   help="number of processes (hosts) in the run")
+    g.add_argument("--process-id", type=int, default=None, help="this process's index")
 
 
 def _load_config(args) -> Any:
@@ -131,6 +146,10 @@ def main(argv: Sequence[str] | None = None) -> int:
             return _cmd_generate(args)
         if args.command == "bench":
             return _cmd_bench(args)
+        if args.command in ("train", "run"):
+            from contactjax import parallel
+
+            parallel.initialize(args.coordinator, args.num_processes, args.process_id)
         if args.command == "train":
             from contactjax.train.commands import train_command
 

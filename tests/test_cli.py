@@ -67,3 +67,12 @@ def test_bad_arguments_give_one_line_errors(capsys, tmp_path, generated):
     assert "n_frames" in _one_line_error(
         capsys, ["generate", "--preset", "quick", "--out", str(out)])
     assert "invalid choice" in _one_line_error(capsys, ["frobnicate"])
+
+
+def test_multi_host_arguments_are_checked_before_anything_runs(capsys, monkeypatch):
+    for v in ("JAX_COORDINATOR_ADDRESS", "JAX_NUM_PROCESSES", "JAX_PROCESS_ID"):
+        monkeypatch.delenv(v, raising=False)
+    assert "give all three" in _one_line_error(
+        capsys, ["train", "--preset", "quick", "--coordinator", "localhost:1234"])
+    assert "process_id=3 is invalid" in _one_line_error(
+        capsys, ["run", "--coordinator", "h:1", "--num-processes", "2", "--process-id", "3"])

@@ -33,6 +33,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from contactjax import parallel
 from contactjax._types import Array, PRNGKey, PyTree
 
 # ---------------------------------------------------------------------------- pytrees
@@ -128,16 +129,20 @@ def _weighted_total(terms: dict[str, Array], weights: dict[str, Array],
 
 
 def _train_step(task: Task, optimizer: Any, state: TrainState, data: Any, batch: Any,
-                total_steps: Array) -> tuple[TrainState, dict[str, Array]]:
+                total_steps: Array, mesh: Any = None) -> tuple[TrainState, dict[str, Array]]:
     """One optimisation step; a no-op (state unchanged, metrics inactive) once
     state.step >= total_steps.
 
     The step is always computed and discarded when inactive (only the last call of a run has
     inactive steps): a `lax.cond` around it made the whole step ~8x slower on XLA:CPU.
+    With a `mesh`, the batch's window axis is sharded over its data axis (data parallelism:
+    parameters replicated, XLA all-reduces the gradients).
     """
     names = task.term_names
     b = batch if task.sample is None else task.sample(
         data, jax.random.fold_in(state.key, state.step))
+    if mesh is not None:
+        b = parallel.constrain_batch(b, mesh)
 
     def objective(params):
         terms = task.loss_terms(params, b)
@@ -211,23 +216,24 @@ def _combine_host(parts: list[dict[str, Any]], names: Sequence[str]) -> dict[str
     return out
 
 
-def make_call(task: Task, optimizer: Any, n_steps: int) -> Callable:
+def make_call(task: Task, optimizer: Any, n_steps: int, mesh: Any = None) -> Callable:
     """The un-jitted call (state, data, xs, total_steps) -> (state, reduced metrics).
 
     `n_steps` steps are fused with `lax.scan` (n_steps == 1: a plain step, no loop); `xs` is
     None for on-device sampling, else a stacked batch [n_steps, ...]. Steps at or beyond
     `total_steps` are no-ops, so one compiled program serves every call, the last one included.
+    `mesh`: a `parallel.make_mesh` mesh whose data axis shards each batch (None: no sharding).
     """
     names = (*task.term_names, *task.aux_names)
 
     def call(state, data, xs, total_steps):
         if n_steps == 1:
             x = None if xs is None else jax.tree_util.tree_map(lambda a: a[0], xs)
-            state, m = _train_step(task, optimizer, state, data, x, total_steps)
+            state, m = _train_step(task, optimizer, state, data, x, total_steps, mesh)
             return state, _reduce_call(jax.tree_util.tree_map(lambda a: a[None], m), names)
 
         def body(s, x):
-            return _train_step(task, optimizer, s, data, x, total_steps)
+            return _train_step(task, optimizer, s, data, x, total_steps, mesh)
 
         state, ms = jax.lax.scan(body, state, xs, length=n_steps)
         return state, _reduce_call(ms, names)
@@ -343,6 +349,8 @@ class MetricsLog:
         self.path.write_text("".join(ln + "\n" for ln in keep))
 
     def write(self, record: dict[str, Any]) -> None:
+        if not parallel.is_primary():  # one writer in a multi-host run
+            return
         rec = {k: (_json_value(v) if not isinstance(v, str) else v) for k, v in record.items()}
         with self.path.open("a") as f:
             f.write(json.dumps(rec) + "\n")
@@ -383,7 +391,7 @@ def fit(task: Task, optimizer: Any, state: TrainState, data: Any, *, run_dirs: S
         stream: Callable[[int], Iterator[Any]] | None = None, sweep: bool = False,
         max_streak: int = 20, progress: bool = True,
         callback: Callable[[dict[str, Any]], None] | None = None,
-        stop: StopFlag | None = None, fuse: bool | None = None
+        stop: StopFlag | None = None, fuse: bool | None = None, mesh: Any = None
         ) -> tuple[TrainState, list[RunResult]]:
     """Trains `state` to `total_steps` in fused calls; logs, evaluates, checkpoints.
 
@@ -412,6 +420,9 @@ def fit(task: Task, optimizer: Any, state: TrainState, data: Any, *, run_dirs: S
       fuse: run the steps_per_call steps of a call as one lax.scan program (default:
         `fuse_default()`, i.e. on accelerators); otherwise the host runs a one-step program
         steps_per_call times per call (same results, same metrics records).
+      mesh: the device mesh (`contactjax.parallel.make_mesh`); default: every device, with the
+        sweep's runs spread over the run axis and each batch split over the data axis. One
+        device is the 1 x 1 mesh, so there is one code path. Only process 0 writes files.
 
     Returns:
       (final state, one RunResult per run).
@@ -428,11 +439,22 @@ def fit(task: Task, optimizer: Any, state: TrainState, data: Any, *, run_dirs: S
     inner = steps_per_call if fuse else 1
     n_programs = steps_per_call // inner
     names = (*task.term_names, *task.aux_names)
-    call = make_call(task, optimizer, inner)
+    mesh = parallel.make_mesh(n_runs if sweep else 1) if mesh is None else mesh
+    parallel.check_batch(mesh, task.batch_size)
+    if stream is not None and jax.process_count() > 1:
+        raise ValueError("stream: host-streamed batches are single-process only; use on-device "
+                         "data (the default) for a multi-host run")
+    call = make_call(task, optimizer, inner, mesh)
     evaluate = make_eval(task)
     if sweep:
-        call = jax.vmap(call, in_axes=(0, None, None, None))
-        evaluate = jax.vmap(evaluate, in_axes=(0, None))
+        # spmd_axis_name: the vmapped run axis is sharded over the mesh's run axis.
+        call = jax.vmap(call, in_axes=(0, None, None, None), spmd_axis_name=parallel.RUN)
+        evaluate = jax.vmap(evaluate, in_axes=(0, None), spmd_axis_name=parallel.RUN)
+    state = parallel.put_state(state, mesh, sweep)
+    if data is not None:
+        data = jax.device_put(data, parallel.replicated(mesh))
+    if eval_data is not None:
+        eval_data = jax.device_put(eval_data, parallel.replicated(mesh))
     call_jit = jax.jit(call, donate_argnums=(0,))
     eval_jit = jax.jit(evaluate)
     logs = [MetricsLog(d / "metrics.jsonl") for d in run_dirs]
@@ -451,9 +473,11 @@ def fit(task: Task, optimizer: Any, state: TrainState, data: Any, *, run_dirs: S
         batches = []
         for _ in range(min(steps_per_call, total_steps - step)):
             batches.append(next(it))
-        return jax.device_put(_stack_xs(batches, steps_per_call))
+        return parallel.put_steps(_stack_xs(batches, steps_per_call), mesh)
 
     def checkpoint(host_state, at_step):
+        if not parallel.is_primary():
+            return
         streaks = np.asarray(host_state.streak).reshape(-1)
         for i, d in enumerate(run_dirs):
             # A run in a streak of skipped steps is suspect: keep its previous checkpoint.

@@ -123,7 +123,7 @@ def train_task(task: Task, configs: Sequence[Config], run_dirs: Sequence[str | P
                stream: Callable[[int], Iterator[Any]] | None = None, sweep: bool = False,
                resume: bool = True, progress: bool = True,
                callback: Callable[[dict[str, Any]], None] | None = None,
-               stop: StopFlag | None = None, fuse: bool | None = None
+               stop: StopFlag | None = None, fuse: bool | None = None, mesh: Any = None
                ) -> tuple[TrainState, list[RunResult]]:
     """Trains `task` for each config (one run, or a vmapped sweep), resuming where possible.
 
@@ -138,7 +138,7 @@ def train_task(task: Task, configs: Sequence[Config], run_dirs: Sequence[str | P
       sweep: train the runs as one vmapped program (required when len(configs) > 1).
       resume: continue from existing checkpoints (else an existing checkpoint is an error).
       progress: tqdm bar.
-      callback, stop, fuse: see engine.fit.
+      callback, stop, fuse, mesh: see engine.fit (mesh default: all devices).
 
     Returns:
       (final state, one RunResult per run).
@@ -184,7 +184,7 @@ def train_task(task: Task, configs: Sequence[Config], run_dirs: Sequence[str | P
         steps_per_call=tc.steps_per_call, checkpoint_every=tc.checkpoint_every,
         eval_every=tc.eval_every, save_checkpoint=save, eval_data=eval_data, stream=stream,
         sweep=sweep, max_streak=tc.nan_patience, progress=progress, callback=callback, stop=stop,
-        fuse=fuse)
+        fuse=fuse, mesh=mesh)
 
 
 def raise_if_diverged(results: Sequence[RunResult]) -> None:
