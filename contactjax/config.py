@@ -516,7 +516,8 @@ def _decode(tp, v):
 def _quick() -> Config:
     return Config(
         data=DataConfig(n_traj=32, n_frames=40, K=3, H=8, batch_size=16, shard_traj=16),
-        render=RenderConfig(width=64, height=64, chunk=256),
+        # 32x32 keeps the main job within ~10 minutes on a 2-core CPU (64x64: ~15-19 min).
+        render=RenderConfig(width=32, height=32, chunk=256),
         train=TrainConfig(steps=300, steps_per_call=25, eval_every=100, checkpoint_every=100),
     )
 
