@@ -26,6 +26,7 @@ import numpy as np
 
 from contactjax.config import Config, DataConfig, to_dict
 from contactjax.data.windows import RGB_SCALE, Batch, Pool, all_windows, frame_offsets, start_range
+from contactjax.nn.serialize import fsync_dir
 
 FORMAT = "contactjax-shards"
 FORMAT_VERSION = 1
@@ -108,17 +109,6 @@ def _diff(a: Any, b: Any, prefix: str = "") -> list[str]:
 # ---------------------------------------------------------------------------- atomic files
 
 
-def _fsync_dir(path: Path) -> None:
-    try:
-        fd = os.open(path, os.O_RDONLY)
-    except OSError:  # pragma: no cover - platforms without directory fds
-        return
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
-
-
 def atomic_write_bytes(path: Path, payload: bytes) -> None:
     """Writes `payload` to `path` via a temporary file, fsync and rename (POSIX-atomic)."""
     path = Path(path)
@@ -128,7 +118,7 @@ def atomic_write_bytes(path: Path, payload: bytes) -> None:
         f.flush()
         os.fsync(f.fileno())
     os.replace(tmp, path)
-    _fsync_dir(path.parent)
+    fsync_dir(path.parent)
 
 
 def shard_name(split: str, index: int) -> str:
@@ -201,7 +191,7 @@ def write_shard(path: Path, record: Mapping[str, np.ndarray]) -> dict[str, Any]:
     finally:
         if tmp.exists():
             tmp.unlink()
-    _fsync_dir(path.parent)
+    fsync_dir(path.parent)
     return {"file": path.name, "bytes": nbytes, "sha256": digest,
             "n_traj": int(np.asarray(record["status"]).shape[0])}
 

@@ -110,7 +110,8 @@ def _write_all(f: BinaryIO, chunks: list[bytes]) -> None:
         f.write(c)
 
 
-def _fsync_dir(directory: Path) -> None:
+def fsync_dir(directory: Path) -> None:
+    """fsyncs a directory, so a rename inside it survives a crash (no-op where unsupported)."""
     try:
         fd = os.open(directory, os.O_RDONLY)
     except OSError:  # pragma: no cover - platforms without directory handles
@@ -146,7 +147,7 @@ def save(path: str | os.PathLike, tree: PyTree, metadata: dict[str, Any] | None 
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise
-    _fsync_dir(path.parent)
+    fsync_dir(path.parent)
     return path
 
 
