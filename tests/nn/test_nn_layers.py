@@ -95,21 +95,6 @@ CONV_CASES = [
 ]
 
 
-@pytest.mark.parametrize("case", CONV_CASES)
-def test_conv2d_matches_float64_reference(case):
-    h, w, c, o, k, s, pad = case
-    layer = L.Conv2D(o, k, stride=s, padding=pad)
-    out_shape, params = abstract_init(layer, (2, h, w, c))
-    params = {"w": jnp.asarray(RNG.normal(size=params["w"].shape), jnp.float32),
-              "b": jnp.asarray(RNG.normal(size=(o,)), jnp.float32)}
-    x = RNG.normal(size=(2, h, w, c)).astype(np.float32)
-    with jax.default_matmul_precision("highest"):
-        y = np.asarray(layer.apply(params, jnp.asarray(x)))
-    ref = ref_conv(x, params["w"], s, pad) + np.asarray(params["b"], np.float64)
-    assert y.shape == ref.shape == out_shape
-    np.testing.assert_allclose(y, ref, rtol=1e-5, atol=1e-5)
-
-
 CONVT_CASES = [
     # (H, W, C_in, C_out, kernel, stride, padding)
     (4, 3, 3, 2, (4, 4), (2, 2), "SAME"),
@@ -121,17 +106,19 @@ CONVT_CASES = [
 ]
 
 
-@pytest.mark.parametrize("case", CONVT_CASES)
-def test_conv_transpose2d_matches_float64_reference(case):
+@pytest.mark.parametrize("layer_fn, reference, case",
+                         [(L.Conv2D, ref_conv, c) for c in CONV_CASES]
+                         + [(L.ConvTranspose2D, ref_conv_transpose, c) for c in CONVT_CASES])
+def test_conv_layers_match_float64_reference(layer_fn, reference, case):
     h, w, c, o, k, s, pad = case
-    layer = L.ConvTranspose2D(o, k, stride=s, padding=pad)
+    layer = layer_fn(o, k, stride=s, padding=pad)
     out_shape, params = abstract_init(layer, (2, h, w, c))
     params = {"w": jnp.asarray(RNG.normal(size=params["w"].shape), jnp.float32),
               "b": jnp.asarray(RNG.normal(size=(o,)), jnp.float32)}
     x = RNG.normal(size=(2, h, w, c)).astype(np.float32)
     with jax.default_matmul_precision("highest"):
         y = np.asarray(layer.apply(params, jnp.asarray(x)))
-    ref = ref_conv_transpose(x, params["w"], s, pad) + np.asarray(params["b"], np.float64)
+    ref = reference(x, params["w"], s, pad) + np.asarray(params["b"], np.float64)
     assert y.shape == ref.shape == out_shape
     np.testing.assert_allclose(y, ref, rtol=1e-5, atol=1e-5)
 
