@@ -13,7 +13,7 @@ slower), train_min (projected wall time of TrainConfig.steps: compile + steps x 
 
     python benchmarks/bench_train.py [--size small|full] [--out FILE] [--device auto|cpu|gpu]
         [--steps-per-call N] [--repeats N] [--batch-size B] [--H H] [--hw PIXELS]
-        [--sweep-runs R] [--models residual,blackbox] [--fuse auto|yes|no]
+        [--sweep-runs R] [--models residual,blackbox] [--fuse auto|yes|no] [--recon-every E]
 
 small = the quick preset (CPU); full = the paper preset (one GPU).
 """
@@ -32,9 +32,8 @@ if __package__ in (None, ""):  # run as a script: make the repository root impor
 
 from benchmarks import _common as C
 
-COLUMNS = ["model", "runs", "batch", "K", "H", "hw", "steps_per_call", "fused", "trace_s",
-           "compile_s",
-           "step_ms", "windows_per_s", "ode_steps", "steps", "train_min"]
+COLUMNS = ["model", "runs", "batch", "K", "H", "hw", "recon_every", "steps_per_call", "fused",
+           "trace_s", "compile_s", "step_ms", "windows_per_s", "ode_steps", "steps", "train_min"]
 DEFAULTS = {"small": dict(preset="quick", steps_per_call=5, repeats=3, sweep_runs=2),
             "full": dict(preset="paper", steps_per_call=20, repeats=3, sweep_runs=0)}
 
@@ -129,7 +128,8 @@ def measure(config: Any, kind: str, steps_per_call: int, repeats: int, runs: int
     step_s = statistics.median(times) / steps_per_call
     d = cfg.data
     return {"model": kind, "runs": runs, "batch": d.batch_size, "K": d.K, "H": d.H,
-            "hw": cfg.render.height, "steps_per_call": steps_per_call, "fused": fuse,
+            "hw": cfg.render.height, "recon_every": cfg.model.recon_every,
+            "steps_per_call": steps_per_call, "fused": fuse,
             "trace_s": trace_s,
             "compile_s": compile_s, "step_ms": 1e3 * step_s,
             "windows_per_s": runs * d.batch_size / step_s, "ode_steps": statistics.median(ode),
@@ -146,6 +146,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     p.add_argument("--batch-size", type=int, default=None, help="override DataConfig.batch_size")
     p.add_argument("--H", type=int, default=None, help="override DataConfig.H")
     p.add_argument("--hw", type=int, default=None, help="override the image size (square)")
+    p.add_argument("--recon-every", type=int, default=None,
+                   help="override ModelConfig.recon_every (decode every e-th window time)")
     p.add_argument("--sweep-runs", type=int, default=None,
                    help="also time a vmapped sweep of this many residual runs (0: none)")
     p.add_argument("--models", default="residual,blackbox")
@@ -167,6 +169,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         data = dataclasses.replace(cfg.data, **data_changes)
         need = (data.K - 1 + data.H) * data.stride + 1
         cfg = cfg.replace(data=dataclasses.replace(data, n_frames=max(data.n_frames, need)))
+    if args.recon_every is not None:
+        cfg = cfg.replace(model=dataclasses.replace(cfg.model, recon_every=args.recon_every))
     if args.hw is not None:
         cfg = cfg.replace(render=dataclasses.replace(cfg.render, width=args.hw, height=args.hw))
     spc = args.steps_per_call or dflt["steps_per_call"]

@@ -358,6 +358,10 @@ class ModelConfig:
     rollout_target: Literal["grad", "stop"] = "grad"
     # L^d scale: "none" (the proposal) or "variance" (divided by the targets' variance).
     rollout_scale: Literal["none", "variance"] = "none"
+    # L^s, L^f at every recon_every-th window time t_0, t_e, t_2e, ... (1: all, the proposal).
+    # Windows start at uniformly random frames, so a fixed subset of window times still covers
+    # every frame; it cuts the decoder's cost (2 decodes per time) by ~recon_every.
+    recon_every: int = 1
 
     def __post_init__(self):
         o = "ModelConfig"
@@ -377,6 +381,7 @@ class ModelConfig:
         _check_int(o, "mlp_depth", self.mlp_depth, 1, 64)
         _check_int(o, "classifier_width", self.classifier_width, 1, 1 << 16)
         _check_int(o, "blackbox_width", self.blackbox_width, 0, 1 << 16)
+        _check_int(o, "recon_every", self.recon_every, 1, 1 << 16)
 
 
 @dataclass(frozen=True)

@@ -115,6 +115,7 @@ def main(argv: list[str] | None = None) -> int:
     import jax
 
     from contactjax.eval.evaluate import evaluate_runs
+    from contactjax.train.engine import StopFlag, graceful_signals
     from contactjax.train.sweep import parse_sweep, sweep_configs
     from contactjax.train.trainer import make_pools, train_sweep
 
@@ -129,21 +130,30 @@ def main(argv: list[str] | None = None) -> int:
     t_all = time.perf_counter()
     kinds = ("residual", "blackbox")
     if not args.skip_train:
-        t = time.perf_counter()
-        pools = make_pools(base)
-        jax.block_until_ready(pools[0].mask_m)
-        times["simulate_render_pools_s"] = time.perf_counter() - t
-        print(f"pools: {times['simulate_render_pools_s']:.1f} s", flush=True)
-        spec = parse_sweep([f"seeds={args.seeds}"], base_seed=0)
-        for kind in kinds:
-            cfg = base.replace(model=dataclasses.replace(base.model, kind=kind))
+        # One stop flag for the whole training phase: SIGINT/SIGTERM (e.g. `timeout`) ends the
+        # current sweep at its next call with a checkpoint, and the script exits instead of
+        # starting the next sweep; the same command resumes every run where it stopped.
+        stop = StopFlag()
+        with graceful_signals(stop):
             t = time.perf_counter()
-            res = train_sweep(sweep_configs(cfg, spec), out / "runs" / kind, pools=pools,
-                              progress=not args.no_progress)
-            times[f"train_{kind}_s"] = time.perf_counter() - t
-            status = [r.status for r in res.results]
-            print(f"trained {kind} x {args.seeds}: {times[f'train_{kind}_s']:.1f} s, {status}",
-                  flush=True)
+            pools = make_pools(base)
+            jax.block_until_ready(pools[0].mask_m)
+            times["simulate_render_pools_s"] = time.perf_counter() - t
+            print(f"pools: {times['simulate_render_pools_s']:.1f} s", flush=True)
+            spec = parse_sweep([f"seeds={args.seeds}"], base_seed=0)
+            for kind in kinds:
+                cfg = base.replace(model=dataclasses.replace(base.model, kind=kind))
+                t = time.perf_counter()
+                res = train_sweep(sweep_configs(cfg, spec), out / "runs" / kind, pools=pools,
+                                  progress=not args.no_progress, stop=stop)
+                times[f"train_{kind}_s"] = time.perf_counter() - t
+                status = [r.status for r in res.results]
+                print(f"trained {kind} x {args.seeds}: {times[f'train_{kind}_s']:.1f} s, "
+                      f"{status}", flush=True)
+                if stop:
+                    print("interrupted: checkpoints written; run the same command again to "
+                          "resume training and evaluate", flush=True)
+                    return 3
         del pools
     t = time.perf_counter()
     meta = {"experiment": f"experiments/residual_vs_blackbox.py --size {args.size}",

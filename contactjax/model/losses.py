@@ -23,8 +23,10 @@ length or latent size, and so that weights transfer between presets):
 
 The full objective (`loss_terms`, eq. 20) on a training window `Batch` (CONTRACTS.md):
 - the encoder sees the K frames of every window time t_0..t_H (frames[:, i:i+K]), giving
-  x(t_0..t_H); the reconstruction terms (eqs. 14, 15) and the contact term (eq. 16) apply at
-  every one of those H+1 times, for both x_m and x_e (one shared decoder);
+  x(t_0..t_H); the reconstruction terms (eqs. 14, 15) apply at every one of those H+1 times
+  (or, with ModelConfig.recon_every = e > 1, at t_0, t_e, t_2e, ...: windows start at random
+  frames, so the subset's mean estimates the same per-frame loss at ~1/e of the decoder's
+  cost), for both x_m and x_e (one shared decoder); the contact term (eq. 16) at every time;
 - the rollout (eq. 18) starts from the encoder's x(t_0) and integrates under Batch.u, held on each
   frame interval dt (so a window interval S*dt holds S control switches); L^d (eq. 19) compares it
   with the encoder's x(t_1..t_H);
@@ -196,12 +198,14 @@ def loss_terms(params: PyTree, spec: ModelSpec, batch: Batch, *,
     x = model.encode(params, spec, inputs.reshape((B * n_times,) + inputs.shape[2:]))
     x = x.reshape(B, n_times, spec.state_dim)
 
-    dec = model.decode(params, spec, x)
+    sel = slice(None, None, cfg.recon_every)  # the decoded window times
+    dec = model.decode(params, spec, x[:, sel])
+    mask_m, mask_e = batch.mask_m[:, sel], batch.mask_e[:, sel]
     terms = {
-        "mask_m": mask_loss(dec["mask_m"], batch.mask_m),
-        "mask_e": mask_loss(dec["mask_e"], batch.mask_e),
-        "flow_m": flow_loss(dec["flow_m"], batch.flow_m, batch.mask_m),
-        "flow_e": flow_loss(dec["flow_e"], batch.flow_e, batch.mask_e),
+        "mask_m": mask_loss(dec["mask_m"], mask_m),
+        "mask_e": mask_loss(dec["mask_e"], mask_e),
+        "flow_m": flow_loss(dec["flow_m"], batch.flow_m[:, sel], mask_m),
+        "flow_e": flow_loss(dec["flow_e"], batch.flow_e[:, sel], mask_e),
     }
     c_logits = model.contact_logits(params, spec, x)
     terms["contact"] = contact_loss(c_logits, batch.contact)

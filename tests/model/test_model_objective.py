@@ -48,9 +48,12 @@ def _np_bce(z, y):
     return np.mean(-(y * np.log(p) + (1 - y) * np.log(1 - p)))
 
 
-def test_terms_match_a_per_time_numpy_reference(setup):
+@pytest.mark.parametrize("recon_every", [1, 2])
+def test_terms_match_a_per_time_numpy_reference(setup, recon_every):
     params, batch = setup
-    terms = jax.jit(lambda p, b: losses.loss_terms(p, SPEC, b, stats=True))(params, batch)
+    spec = dataclasses.replace(SPEC, model=dataclasses.replace(SPEC.model,
+                                                               recon_every=recon_every))
+    terms = jax.jit(lambda p, b: losses.loss_terms(p, spec, b, stats=True))(params, batch)
     assert set(losses.TERM_NAMES) <= set(terms)
     B = batch.frames.shape[0]
     # encoder on the K frames of every window time, one time at a time
@@ -60,6 +63,8 @@ def test_terms_match_a_per_time_numpy_reference(setup):
     want = {"mask_m": [], "mask_e": [], "flow_m": [], "flow_e": [], "contact": []}
     for i in range(H + 1):
         for half, sl in (("m", slice(0, d)), ("e", slice(d, 2 * d))):
+            if i % recon_every:  # only t_0, t_e, t_2e, ... are decoded
+                continue
             from contactjax.model import autoencoder
             logit, flow = autoencoder.decode(params["autoencoder"], SPEC.model, (HW, HW),
                                              jnp.asarray(xs[:, i, sl]))
