@@ -22,6 +22,9 @@ Presets (`experiment_config`): "gpu" sized for one H100 in well under 15 minutes
 yet measured: see experiments/RESULTS.md), and "smoke", a tiny end-to-end check for a CPU.
 Windows use stride 2 (one window interval = 2 frames = 50 ms), training windows span
 H = 20 intervals (1 s) and the evaluation rolls out 40 intervals (2 s of simulated time).
+The decoder costs ~8x the encoder per window time (both latents, upsampling to 64 x 64), so the
+reconstruction terms are taken at every 4th window time (`ModelConfig.recon_every`); the encoder
+still sees every time (L^d needs all of x(t_1..t_H)).
 """
 
 from __future__ import annotations
@@ -60,10 +63,10 @@ def experiment_config(size: str = "gpu", steps: int | None = None) -> Config:
             render=RenderConfig(width=64, height=64, chunk=8192),
             model=ModelConfig(latent_dim=16, enc_channels=(32, 64, 128),
                               dec_channels=(128, 64, 32), mlp_width=128, mlp_depth=2,
-                              classifier_width=128),
+                              classifier_width=128, recon_every=4),
             ode=ODEConfig(method="dopri5", rtol=1e-4, atol=1e-5, max_steps=512),
-            train=TrainConfig(steps=2000, lr=1e-3, warmup_steps=100, steps_per_call=100,
-                              eval_every=500, checkpoint_every=1000, eval_batches=2),
+            train=TrainConfig(steps=1000, lr=1e-3, warmup_steps=100, steps_per_call=100,
+                              eval_every=500, checkpoint_every=500, eval_batches=2),
         )
     elif size == "smoke":
         cfg = Config(
