@@ -13,7 +13,8 @@ slower), train_min (projected wall time of TrainConfig.steps: compile + steps x 
 
     python benchmarks/bench_train.py [--size small|full] [--out FILE] [--device auto|cpu|gpu]
         [--steps-per-call N] [--repeats N] [--batch-size B] [--H H] [--hw PIXELS]
-        [--sweep-runs R] [--models residual,blackbox] [--fuse auto|yes|no] [--recon-every E]
+        [--sweep-runs R] [--sweep-batching auto|map|vmap|both] [--models residual,blackbox]
+        [--fuse auto|yes|no] [--recon-every E]
 
 small = the quick preset (CPU); full = the paper preset (one GPU).
 """
@@ -32,8 +33,9 @@ if __package__ in (None, ""):  # run as a script: make the repository root impor
 
 from benchmarks import _common as C
 
-COLUMNS = ["model", "runs", "batch", "K", "H", "hw", "recon_every", "steps_per_call", "fused",
-           "trace_s", "compile_s", "step_ms", "windows_per_s", "ode_steps", "steps", "train_min"]
+COLUMNS = ["model", "runs", "sweep", "batch", "K", "H", "hw", "recon_every", "steps_per_call",
+           "fused", "trace_s", "compile_s", "step_ms", "windows_per_s", "ode_steps", "steps",
+           "train_min"]
 DEFAULTS = {"small": dict(preset="quick", steps_per_call=5, repeats=3, sweep_runs=2),
             "full": dict(preset="paper", steps_per_call=20, repeats=3, sweep_runs=0)}
 
@@ -83,11 +85,14 @@ def synthetic_pool(key: Any, n_traj: int, config: Any) -> Any:
 
 
 def measure(config: Any, kind: str, steps_per_call: int, repeats: int, runs: int = 1,
-            n_traj: int = 64, fuse: bool | None = None) -> dict[str, Any]:
+            n_traj: int = 64, fuse: bool | None = None,
+            sweep_map: bool | None = None) -> dict[str, Any]:
     """Compile and time the train call of `config` with the model `kind`.
 
     fuse: one lax.scan of steps_per_call steps per program (default: engine.fuse_default(),
     i.e. on accelerators), else a one-step program run steps_per_call times (as the trainer).
+    sweep_map: a sweep's runs looped (True) or vmapped (False); default
+    engine.sweep_map_default() (looped on accelerators), as the trainer.
     """
     import jax
     import jax.numpy as jnp
@@ -105,8 +110,9 @@ def measure(config: Any, kind: str, steps_per_call: int, repeats: int, runs: int
     fuse = engine.fuse_default() if fuse is None else fuse
     inner = steps_per_call if fuse else 1
     call = engine.make_call(task, opt, inner)
+    sweep_map = engine.sweep_map_default() if sweep_map is None else sweep_map
     if sweep:
-        call = jax.vmap(call, in_axes=(0, None, None, None))
+        call = engine.lift_runs(call, runs, 1, sweep_map)
     total = jnp.asarray(cfg.train.steps, jnp.int32)
     jitted = jax.jit(call, donate_argnums=(0,))
     t0 = time.perf_counter()
@@ -130,6 +136,7 @@ def measure(config: Any, kind: str, steps_per_call: int, repeats: int, runs: int
     return {"model": kind, "runs": runs, "batch": d.batch_size, "K": d.K, "H": d.H,
             "hw": cfg.render.height, "recon_every": cfg.model.recon_every,
             "steps_per_call": steps_per_call, "fused": fuse,
+            "sweep": ("map" if sweep_map else "vmap") if sweep else "-",
             "trace_s": trace_s,
             "compile_s": compile_s, "step_ms": 1e3 * step_s,
             "windows_per_s": runs * d.batch_size / step_s, "ode_steps": statistics.median(ode),
@@ -151,6 +158,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     p.add_argument("--sweep-runs", type=int, default=None,
                    help="also time a vmapped sweep of this many residual runs (0: none)")
     p.add_argument("--models", default="residual,blackbox")
+    p.add_argument("--sweep-batching", choices=("auto", "map", "vmap", "both"), default="auto",
+                   help="a sweep's runs looped or vmapped (auto: looped on accelerators)")
     p.add_argument("--fuse", choices=("auto", "yes", "no"), default="auto",
                    help="steps of a call in one lax.scan (auto: on accelerators only)")
     args = p.parse_args(argv)
@@ -182,8 +191,11 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         rows.append(measure(cfg, kind, spc, repeats, fuse=fuse))
         print(C.table(rows[-1:], COLUMNS), flush=True)
     if sweep_runs > 1:
-        rows.append(measure(cfg, "residual", spc, repeats, runs=sweep_runs, fuse=fuse))
-        print(C.table(rows[-1:], COLUMNS), flush=True)
+        modes = {"auto": [None], "map": [True], "vmap": [False], "both": [True, False]}
+        for sm in modes[args.sweep_batching]:
+            rows.append(measure(cfg, "residual", spc, repeats, runs=sweep_runs, fuse=fuse,
+                                sweep_map=sm))
+            print(C.table(rows[-1:], COLUMNS), flush=True)
     return C.report(f"train: fused train calls ({dflt['preset']} preset shapes)", rows,
                     args.out, columns=COLUMNS + ["peak_mem_gb"], notes=[
                         "synthetic pool with the preset's shapes; step_ms = median call / "

@@ -252,6 +252,58 @@ def fuse_default() -> bool:
     return jax.default_backend() != "cpu"
 
 
+def sweep_map_default() -> bool:
+    """Whether a sweep loops over the runs on one device (else it vmaps them).
+
+    vmapping a convolution over per-run weights makes it a grouped convolution, which the GPU
+    runs far slower than the plain one: on an H200 three vmapped runs of the experiment's model
+    took 365 ms per step against 35 ms for one run (benchmarks/RESULTS.md), so on accelerators
+    the runs are looped. On XLA:CPU a loop costs what `fuse_default` describes, so CPU vmaps.
+    """
+    return jax.default_backend() != "cpu"
+
+
+def lift_runs(fn: Callable, n_runs: int, n_groups: int, use_map: bool) -> Callable:
+    """fn(state, *shared) for one run -> the same for `n_runs` stacked runs (leading [R] axis).
+
+    The runs are split into `n_groups` blocks of R / n_groups (the mesh's run axis: one block
+    per device group); blocks are vmapped with `spmd_axis_name` so XLA places each on its
+    devices, and within a block the runs are vmapped too (`use_map` False) or looped with
+    `lax.map` (True). Same results either way (to rounding).
+
+    Raises:
+      ValueError: n_runs not a multiple of n_groups.
+    """
+    if n_runs % n_groups:
+        raise ValueError(f"mesh: its run axis ({n_groups} device groups) must divide the "
+                         f"number of runs, got {n_runs} runs")
+    if not use_map:
+        return _vmap_first(fn)
+    inner = n_runs // n_groups
+
+    def lifted(states, *shared):
+        def block(sb):
+            return jax.lax.map(lambda st: fn(st, *shared), sb)
+
+        if n_groups == 1:
+            return block(states)
+        split = jax.tree_util.tree_map(lambda a: a.reshape((n_groups, inner) + a.shape[1:]),
+                                       states)
+        out = jax.vmap(block, spmd_axis_name=parallel.RUN)(split)
+        return jax.tree_util.tree_map(lambda a: a.reshape((n_runs,) + a.shape[2:]), out)
+
+    return lifted
+
+
+def _vmap_first(fn: Callable) -> Callable:
+    """vmap over the first argument only (the others shared); spmd_axis_name shards the
+    vmapped run axis over the mesh's run axis."""
+    def lifted(states, *shared):
+        return jax.vmap(lambda st: fn(st, *shared), spmd_axis_name=parallel.RUN)(states)
+
+    return lifted
+
+
 def make_eval(task: Task) -> Callable:
     """The un-jitted evaluation (params, eval_data) -> {term: [] float32, "loss" excluded}."""
     if task.eval_terms is not None:
@@ -391,8 +443,8 @@ def fit(task: Task, optimizer: Any, state: TrainState, data: Any, *, run_dirs: S
         stream: Callable[[int], Iterator[Any]] | None = None, sweep: bool = False,
         max_streak: int = 20, progress: bool = True,
         callback: Callable[[dict[str, Any]], None] | None = None,
-        stop: StopFlag | None = None, fuse: bool | None = None, mesh: Any = None
-        ) -> tuple[TrainState, list[RunResult]]:
+        stop: StopFlag | None = None, fuse: bool | None = None, mesh: Any = None,
+        sweep_map: bool | None = None) -> tuple[TrainState, list[RunResult]]:
     """Trains `state` to `total_steps` in fused calls; logs, evaluates, checkpoints.
 
     Args:
@@ -423,6 +475,8 @@ def fit(task: Task, optimizer: Any, state: TrainState, data: Any, *, run_dirs: S
       mesh: the device mesh (`contactjax.parallel.make_mesh`); default: every device, with the
         sweep's runs spread over the run axis and each batch split over the data axis. One
         device is the 1 x 1 mesh, so there is one code path. Only process 0 writes files.
+      sweep_map: how a sweep's runs share a device (see `lift_runs`): True loops over them
+        (`lax.map`), False vmaps them; default `sweep_map_default()` (loop on accelerators).
 
     Returns:
       (final state, one RunResult per run).
@@ -447,9 +501,9 @@ def fit(task: Task, optimizer: Any, state: TrainState, data: Any, *, run_dirs: S
     call = make_call(task, optimizer, inner, mesh)
     evaluate = make_eval(task)
     if sweep:
-        # spmd_axis_name: the vmapped run axis is sharded over the mesh's run axis.
-        call = jax.vmap(call, in_axes=(0, None, None, None), spmd_axis_name=parallel.RUN)
-        evaluate = jax.vmap(evaluate, in_axes=(0, None), spmd_axis_name=parallel.RUN)
+        use_map = sweep_map_default() if sweep_map is None else sweep_map
+        call = lift_runs(call, n_runs, mesh.shape[parallel.RUN], use_map)
+        evaluate = lift_runs(evaluate, n_runs, mesh.shape[parallel.RUN], use_map)
     state = parallel.put_state(state, mesh, sweep)
     if data is not None:
         data = jax.device_put(data, parallel.replicated(mesh))
@@ -588,5 +642,5 @@ def _fmt(v: float) -> str:
 
 
 __all__ = ["MetricsLog", "RunResult", "StopFlag", "Task", "TrainState", "fit", "fuse_default",
-           "graceful_signals", "index_run", "init_state", "make_call", "make_eval",
-           "read_metrics", "stack_trees", "to_host", "tree_all_finite"]
+           "graceful_signals", "index_run", "init_state", "lift_runs", "make_call", "make_eval",
+           "read_metrics", "stack_trees", "sweep_map_default", "to_host", "tree_all_finite"]

@@ -123,9 +123,10 @@ def train_task(task: Task, configs: Sequence[Config], run_dirs: Sequence[str | P
                stream: Callable[[int], Iterator[Any]] | None = None, sweep: bool = False,
                resume: bool = True, progress: bool = True,
                callback: Callable[[dict[str, Any]], None] | None = None,
-               stop: StopFlag | None = None, fuse: bool | None = None, mesh: Any = None
-               ) -> tuple[TrainState, list[RunResult]]:
-    """Trains `task` for each config (one run, or a vmapped sweep), resuming where possible.
+               stop: StopFlag | None = None, fuse: bool | None = None, mesh: Any = None,
+               sweep_map: bool | None = None) -> tuple[TrainState, list[RunResult]]:
+    """Trains `task` for each config (one run, or a sweep in one program), resuming where
+    possible.
 
     Args:
       task: the problem (engine.Task).
@@ -135,10 +136,10 @@ def train_task(task: Task, configs: Sequence[Config], run_dirs: Sequence[str | P
       data: on-device data for task.sample.
       eval_data: held-out data for the periodic evaluation (None: none).
       stream: host batches `stream(step)` when task.sample is None.
-      sweep: train the runs as one vmapped program (required when len(configs) > 1).
+      sweep: train the runs as one program (required when len(configs) > 1).
       resume: continue from existing checkpoints (else an existing checkpoint is an error).
       progress: tqdm bar.
-      callback, stop, fuse, mesh: see engine.fit (mesh default: all devices).
+      callback, stop, fuse, mesh, sweep_map: see engine.fit (mesh default: all devices).
 
     Returns:
       (final state, one RunResult per run).
@@ -184,7 +185,7 @@ def train_task(task: Task, configs: Sequence[Config], run_dirs: Sequence[str | P
         steps_per_call=tc.steps_per_call, checkpoint_every=tc.checkpoint_every,
         eval_every=tc.eval_every, save_checkpoint=save, eval_data=eval_data, stream=stream,
         sweep=sweep, max_streak=tc.nan_patience, progress=progress, callback=callback, stop=stop,
-        fuse=fuse, mesh=mesh)
+        fuse=fuse, mesh=mesh, sweep_map=sweep_map)
 
 
 def raise_if_diverged(results: Sequence[RunResult]) -> None:

@@ -42,6 +42,12 @@ def test_sweep_over_run_and_data_axes_equals_one_device(multidevice):
     assert multidevice["lr_runs_differ"] > 1e-3  # the two runs really are different runs
 
 
+def test_looped_sweep_on_a_mesh_equals_a_vmapped_one(multidevice):
+    # lift_runs(use_map=True): device groups vmapped over the run axis, runs looped inside.
+    assert multidevice["map_param_sharding"] == ["run"]
+    assert multidevice["map_runs4_run2_data2_vs_vmap_1"] <= 1e-5
+
+
 def test_mesh_shapes_and_errors():
     mesh = parallel.make_mesh(3)
     assert mesh.axis_names == (parallel.RUN, parallel.DATA)
