@@ -405,20 +405,56 @@ def _normalize_affine(x: Array, groups: int, spatial: bool, scale: Array, bias: 
     (var does not depend on k, so k's gradient is exactly zero and is stopped). The affine
     is folded into per-group coefficients, `y = d * a + (bias - E[d] * a)` with
     `a = scale / sqrt(var + eps)`: one multiply-add per element, forward and backward.
+    `spatial` statistics go through `_spatial_group_norm` instead.
     """
+    if spatial and x.ndim > 2:
+        return _spatial_group_norm(x, groups, scale, bias, eps)
     c = x.shape[-1]
     xg = x.reshape(x.shape[:-1] + (groups, c // groups))
     xg = xg.astype(jnp.promote_types(x.dtype, jnp.float32))
-    axes = (tuple(range(1, x.ndim - 1)) if spatial else ()) + (xg.ndim - 1,)
-    k = xg
-    for ax in axes:
-        k = lax.slice_in_dim(k, 0, 1, axis=ax)
-    d = xg - lax.stop_gradient(k)
+    axes = (xg.ndim - 1,)
+    k = lax.stop_gradient(lax.slice_in_dim(xg, 0, 1, axis=-1))
+    d = xg - k
     m1 = jnp.mean(d, axis=axes, keepdims=True)
     var = jnp.maximum(jnp.mean(jnp.square(d), axis=axes, keepdims=True) - jnp.square(m1), 0.0)
     a = lax.rsqrt(var + eps) * scale.reshape(groups, c // groups)
     y = d * a + (bias.reshape(groups, c // groups) - m1 * a)
     return y.reshape(x.shape).astype(x.dtype)
+
+
+def _spatial_group_norm(x: Array, groups: int, scale: Array, bias: Array, eps: float) -> Array:
+    """GroupNorm of `x: [B, ..., C]` through per-channel statistics.
+
+    The reductions run over the spatial axes only, keeping channels minor (on a GPU a plain
+    column reduction; reducing H, W and the group's channels at once moved ~10% more bytes per
+    train step, see benchmarks/RESULTS.md). Each channel c is shifted by its first element k_c
+    (the one-pass formula of `_normalize_affine`, stop-gradient); the channels of a group are
+    then combined exactly (the parallel variance of Chan et al. 1979): with means m_c and
+    variances v_c over the same count, the group has mean m = mean_c m_c and variance
+    mean_c (v_c + (m_c - m)^2). Means are taken relative to the group's first channel's shift,
+    so no large offset is ever subtracted from a large value.
+    """
+    c = x.shape[-1]
+    gshape = (groups, c // groups)
+    xf = x.astype(jnp.promote_types(x.dtype, jnp.float32))
+    sp = tuple(range(1, x.ndim - 1))
+    k = xf
+    for ax in sp:
+        k = lax.slice_in_dim(k, 0, 1, axis=ax)
+    k = lax.stop_gradient(k)  # [B, 1.., C]
+    d = xf - k
+    s1 = jnp.mean(d, axis=sp, keepdims=True)  # per-channel E[x - k_c]
+    v_c = jnp.maximum(jnp.mean(jnp.square(d), axis=sp, keepdims=True) - jnp.square(s1), 0.0)
+    to_g = lambda z: z.reshape(z.shape[:-1] + gshape)  # noqa: E731
+    kg = to_g(k)
+    delta = kg - kg[..., :1]  # k_c - k_first: a difference of nearby inputs, exact
+    m_c = delta + to_g(s1)  # channel means relative to the group's first shift
+    m_g = jnp.mean(m_c, axis=-1, keepdims=True)
+    var = jnp.mean(to_g(v_c) + jnp.square(m_c - m_g), axis=-1, keepdims=True)
+    a = lax.rsqrt(var + eps) * scale.reshape(gshape)
+    off = bias.reshape(gshape) + (delta - m_g) * a  # y = (x - k_c + k_c - mean) a + bias
+    y = d * a.reshape(k.shape) + off.reshape(k.shape)
+    return y.astype(x.dtype)
 
 
 def LayerNorm(*, eps: float = 1e-5, dtype: Any = jnp.float32) -> Layer:
