@@ -370,8 +370,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         "CPU reference run (2 loaded cores, B=64, 2026-12-13): ours checkpoint shared fwd 2.3 ms "
         "/ grad 30.5 ms; diffrax RecursiveCheckpoint 15.6 / 30.5 ms; jax.experimental.ode "
         "11.8 / 387 ms; torchdiffeq 774 / 1515 ms",
-        "GPU prediction (H100, B=1024): ours checkpoint shared fwd ~2 ms, loss+grad ~6-9 ms "
-        "(diffrax 6.4 / 22.1 ms in GPU.md)",
+        "GPU reference run (H200, B=1024, 2026-12-13): ours checkpoint shared fwd 1.25 ms / grad "
+        "4.07 ms; diffrax RecursiveCheckpoint 4.50 / 13.7 ms; jax.experimental.ode 3.82 / 41.9 ms",
     ]
     cols = ["method", "fwd_ms", "grad_ms", "compile_s", "steps", "fevals", "status", "mem_MB",
             "y_err", "g_err"]

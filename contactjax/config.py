@@ -528,12 +528,16 @@ def _quick() -> Config:
 
 
 def _paper() -> Config:
+    # Sized for the 30-minute goal on one GPU from measured step times (benchmarks/RESULTS.md,
+    # H200): decoding all 41 window times costs ~4x the flops of every 8th (the decoder is ~8x
+    # the encoder per time), and the residual model's step at recon_every=8 is 96.5 ms, so
+    # 16000 steps project to ~27 min. That this many steps converges is not yet measured.
     return Config(
         data=DataConfig(n_traj=4096, n_frames=100, K=3, H=40, batch_size=256, shard_traj=256),
         render=RenderConfig(width=64, height=64, chunk=8192),
         model=ModelConfig(latent_dim=16, enc_channels=(32, 64, 128), dec_channels=(128, 64, 32),
-                          mlp_width=128, mlp_depth=2, classifier_width=128),
-        train=TrainConfig(steps=20000, steps_per_call=100, eval_every=1000,
+                          mlp_width=128, mlp_depth=2, classifier_width=128, recon_every=8),
+        train=TrainConfig(steps=16000, steps_per_call=100, eval_every=1000,
                           checkpoint_every=1000),
     )
 
