@@ -64,7 +64,7 @@ def build_parser() -> argparse.ArgumentParser:
     from contactjax.train.commands import add_run_arguments, add_train_arguments
 
     t = add_train_arguments(sub.add_parser(
-        "train", help="train the residual model or the black-box baseline, or a vmapped sweep"))
+        "train", help="train the residual model or the black-box baseline, or a sweep"))
     add_evaluate_arguments(sub.add_parser(
         "evaluate", help="evaluate trained runs: errors vs horizon, baselines, report"))
     r = add_run_arguments(sub.add_parser(

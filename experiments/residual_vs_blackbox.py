@@ -8,7 +8,7 @@ One command trains every run and writes the report:
 What it does, in one process:
   1. simulates and renders the training and held-out pools once, on the default device
      (`train.trainer.make_pools`), shared by every run;
-  2. trains `--seeds` seeds of the gated residual model (eq. 11) as ONE vmapped sweep, then the
+  2. trains `--seeds` seeds of the gated residual model (eq. 11) as ONE sweep program, then the
      same seeds of the parameter-matched black box (eq. 17 with an MLP f) as a second sweep
      (the model kind changes the compiled program, so it cannot share the first sweep);
   3. evaluates all runs (`contactjax.eval.evaluate_runs`): latent rollout error (eq. 19),
@@ -18,8 +18,9 @@ What it does, in one process:
   4. writes OUT/report/{report.md, results.json, plots/, videos/}, OUT/experiment.json (the
      configs and wall-clock time of every stage) and prints the targets table.
 
-Presets (`experiment_config`): "gpu" sized for one H100 in well under 15 minutes (estimated, not
-yet measured: see experiments/RESULTS.md), and "smoke", a tiny end-to-end check for a CPU.
+Presets (`experiment_config`): "gpu" sized for one 10-minute call on one GPU (training ~3.5 min
+predicted from measured step times; the whole run not yet measured: see experiments/RESULTS.md),
+and "smoke", a tiny end-to-end check for a CPU.
 Windows use stride 2 (one window interval = 2 frames = 50 ms), training windows span
 H = 20 intervals (1 s) and the evaluation rolls out 40 intervals (2 s of simulated time).
 The decoder costs ~8x the encoder per window time (both latents, upsampling to 64 x 64), so the

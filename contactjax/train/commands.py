@@ -89,7 +89,7 @@ def add_train_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentPar
                         help="training seed (default: the config's train.seed)")
     parser.add_argument("--sweep", nargs="+", type=sweep_token, default=None,
                         metavar="NAME=V1,V2",
-                        help="train the cartesian product of these settings as one vmapped "
+                        help="train the cartesian product of these settings as one "
                              "program, e.g. seeds=5 lr=1e-3,3e-4; sweepable: seed(s), lr, "
                              "weight_decay, clip_norm and the loss weights mask_m, mask_e, "
                              "flow_m, flow_e, contact, dynamics")
@@ -168,7 +168,7 @@ def _summarise(results: Any) -> int:
 
 
 def train_command(args: argparse.Namespace) -> int:
-    """`contactjax train`: one run or a vmapped sweep; returns the exit status."""
+    """`contactjax train`: one run or a sweep; returns the exit status."""
     from contactjax.train import trainer
     from contactjax.train.sweep import parse_sweep, sweep_configs
 
@@ -190,7 +190,7 @@ def train_command(args: argparse.Namespace) -> int:
         if configs is None:
             result = trainer.train(cfg, out, **kw)
         else:
-            print(f"sweep: {len(configs)} runs in one vmapped program -> {out}/run_*/")
+            print(f"sweep: {len(configs)} runs in one program -> {out}/run_*/")
             result = trainer.train_sweep(configs, out, **kw)
     except trainer.TrainingDiverged as e:
         print(f"contactjax train: {e}", file=sys.stderr)

@@ -1,11 +1,12 @@
-"""Sweeps: N training runs (seeds x hyper-parameters) as one vmapped, jitted program.
+"""Sweeps: N training runs (seeds x hyper-parameters) as one jitted program.
 
 A sweep is the cartesian product of the values given for each swept setting, e.g.
 `seeds=5 lr=1e-3,3e-4` is 10 runs. All runs share one compiled program: their parameters,
-optimizer states and hyper-parameters carry a leading [R] axis and the train call is
-`jit(vmap(call))`. Each run writes its own `run_dir/run_000/` (config.json with its own
-TrainConfig, checkpoint, metrics.jsonl), so `contactjax.load(run_dir / "run_000")` works on it
-as on a single run.
+optimizer states and hyper-parameters carry a leading [R] axis and the train call is lifted
+over it by `engine.lift_runs`: vmapped over the mesh's run axis (one block of runs per device
+group) and, within a device, looped with `lax.map` on accelerators or vmapped on CPU. Each run
+writes its own `run_dir/run_000/` (config.json with its own TrainConfig, checkpoint,
+metrics.jsonl), so `contactjax.load(run_dir / "run_000")` works on it as on a single run.
 
 What can vary under vmap (traced values, `SWEEPABLE`):
   seed / seeds         the run key: parameter init and the order of sampled windows
@@ -17,12 +18,14 @@ What cannot (`NOT_SWEEPABLE`): anything that changes array shapes or the compile
   step budget, steps, steps_per_call and warmup_steps (the schedule's shape is static).
   Run one sweep per value of those instead.
 
-Cost: vmapping over convolution weights turns each conv into a grouped convolution. On a 2-core
-CPU (XLA:CPU, jax 0.10.2, quick preset, 64x64) a 2-run sweep took 8.2 s per step against 1.3 s
-for one run, i.e. 3x slower per run than separate runs: on CPU, prefer separate processes; on
-a GPU measure it (`benchmarks/bench_train.py --sweep-runs R`).
+Cost: vmapping over convolution weights turns each conv into a grouped convolution. On an
+H200 three vmapped runs of the experiment's model took 365 ms per step against 35 ms for one, so
+accelerators loop the runs instead (~R x one run, predicted). On a 2-core CPU (XLA:CPU, jax
+0.10.2, quick preset, 64x64) a 2-run vmapped sweep took 8.2 s per step against 1.3 s for one
+run, and looping is worse still there (a rolled loop): on CPU, prefer separate processes.
+`benchmarks/bench_train.py --sweep-runs R --sweep-batching both` measures both.
 
-Equality with separate runs: a vmapped run computes the same mathematics as the single run with
+Equality with separate runs: a swept run computes the same mathematics as the single run with
 the same settings; XLA may order the batched reductions differently, so results agree to float32
 round-off, not bitwise (tests/train checks this).
 """
@@ -123,7 +126,7 @@ def parse_sweep(items: Sequence[str] | str, base_seed: int = 0) -> SweepSpec:
         if not sep or not name or not rhs.strip():
             raise ValueError(f"sweep: {tok!r} is not of the form name=v1,v2,...")
         if name in NOT_SWEEPABLE:
-            raise ValueError(f"sweep: {name} cannot vary in one vmapped sweep "
+            raise ValueError(f"sweep: {name} cannot vary within one sweep program "
                              f"({NOT_SWEEPABLE[name]}); run a separate sweep per value")
         if name not in SWEEPABLE:
             raise ValueError(f"sweep: unknown setting {name!r}; sweepable: {', '.join(SWEEPABLE)}")

@@ -1,6 +1,6 @@
 """Training: configs -> optimizer and state, resume from the run directory, the fused loop.
 
-`train_task` drives any `engine.Task` for one run or a vmapped sweep of runs (same code path);
+`train_task` drives any `engine.Task` for one run or a sweep of runs (same code path);
 `train` / `train_sweep` (further below) build the Task of the real model from a `Config`.
 
 Resume: when run_dir already holds a checkpoint of a run with the same configuration (the step
@@ -70,7 +70,7 @@ def _check_shared(configs: Sequence[Config]) -> None:
             diff.append("train (other than lr, weight_decay, clip_norm, seed, loss_weights)")
         if diff:
             raise ValueError(f"configs: run {i} differs from run 0 in {diff}, which cannot vary "
-                             f"within one vmapped program")
+                             f"within one sweep program")
 
 
 def fresh_state(task: Task, optimizer: optim.Optimizer, configs: Sequence[Config],
@@ -352,7 +352,7 @@ def train_sweep(configs: Sequence[Config], run_dir: str | Path, *,
                 pools: tuple[Any, Any] | None = None, data_dir: str | Path | None = None,
                 stream: bool = False, resume: bool = True, progress: bool = True,
                 stop: StopFlag | None = None) -> TrainResult:
-    """Trains the runs of a sweep (see `sweep.sweep_configs`) as one vmapped program.
+    """Trains the runs of a sweep (see `sweep.sweep_configs`) as one program.
 
     Run i goes to run_dir/run_{i:03d}/ (its own config.json, checkpoint.ckpt, metrics.jsonl).
     A run that diverges is stopped (its last good checkpoint kept) while the others go on; its

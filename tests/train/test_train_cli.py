@@ -26,7 +26,7 @@ def _fails(capsys, argv, match):
     (["train", "--preset", "huge"], "invalid choice: 'huge'"),
     (["train", "--seed", "-3"], "expected a seed in [0, 2^31), got -3"),
     (["train", "--sweep", "lr=fast"], "lr='fast' is not a number"),
-    (["train", "--sweep", "latent_dim=4,8"], "latent_dim cannot vary in one vmapped sweep"),
+    (["train", "--sweep", "latent_dim=4,8"], "latent_dim cannot vary within one sweep program"),
     (["train", "--sweep", "seeds"], "not of the form name=v1,v2"),
     (["train", "--sweep"], "expected at least one argument"),
     (["run", "--steps", "-1"], "expected a positive integer"),

@@ -42,7 +42,7 @@ def test_sweep_configs_set_each_runs_train_config():
     (["seeds=0"], "seeds=0 must be >= 1"),
     (["seeds=2.5"], "is not an integer"),
     (["seed=-1"], "must be >= 0"),
-    (["latent_dim=4,8"], "latent_dim cannot vary in one vmapped sweep .*parameter shapes"),
+    (["latent_dim=4,8"], "latent_dim cannot vary within one sweep program .*parameter shapes"),
     (["batch_size=8"], "batch_size cannot vary"),
     (["warmup_steps=1,2"], "warmup_steps cannot vary"),
     (["momentum=0.9"], "unknown setting 'momentum'"),
