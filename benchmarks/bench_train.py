@@ -13,7 +13,7 @@ slower), train_min (projected wall time of TrainConfig.steps: compile + steps x 
 
     python benchmarks/bench_train.py [--size small|full] [--out FILE] [--device auto|cpu|gpu]
         [--steps-per-call N] [--repeats N] [--batch-size B] [--H H] [--hw PIXELS]
-        [--sweep-runs R] [--sweep-batching auto|map|vmap|both] [--models residual,blackbox]
+        [--sweep-runs R] [--sweep-batching loop|vmap|both] [--models residual,blackbox]
         [--fuse auto|yes|no] [--recon-every E]
 
 small = the quick preset (CPU); full = the paper preset (one GPU).
@@ -86,13 +86,13 @@ def synthetic_pool(key: Any, n_traj: int, config: Any) -> Any:
 
 def measure(config: Any, kind: str, steps_per_call: int, repeats: int, runs: int = 1,
             n_traj: int = 64, fuse: bool | None = None,
-            sweep_map: bool | None = None) -> dict[str, Any]:
+            sweep_vmap: bool = False) -> dict[str, Any]:
     """Compile and time the train call of `config` with the model `kind`.
 
     fuse: one lax.scan of steps_per_call steps per program (default: engine.fuse_default(),
     i.e. on accelerators), else a one-step program run steps_per_call times (as the trainer).
-    sweep_map: a sweep's runs looped (True) or vmapped (False); default
-    engine.sweep_map_default() (looped on accelerators), as the trainer.
+    sweep_vmap: a sweep's runs vmapped into one program (True) or one single-run program called
+    run after run (False, the trainer's default on one device).
     """
     import jax
     import jax.numpy as jnp
@@ -110,17 +110,19 @@ def measure(config: Any, kind: str, steps_per_call: int, repeats: int, runs: int
     fuse = engine.fuse_default() if fuse is None else fuse
     inner = steps_per_call if fuse else 1
     call = engine.make_call(task, opt, inner)
-    sweep_map = engine.sweep_map_default() if sweep_map is None else sweep_map
-    if sweep:
-        call = engine.lift_runs(call, runs, 1, sweep_map)
+    looped = sweep and not sweep_vmap
+    if sweep and sweep_vmap:
+        call = engine.vmap_runs(call)
     total = jnp.asarray(cfg.train.steps, jnp.int32)
     jitted = jax.jit(call, donate_argnums=(0,))
     t0 = time.perf_counter()
-    lowered = jitted.lower(state, pool, None, total)
+    lowered = jitted.lower(engine.index_run(state, 0) if looped else state, pool, None, total)
     trace_s = time.perf_counter() - t0
     t0 = time.perf_counter()
     compiled = lowered.compile()
     compile_s = time.perf_counter() - t0
+    if looped:  # as the trainer: one single-run program called for each run
+        compiled = engine.loop_runs(compiled, runs)
     state, m = compiled(state, pool, None, total)  # warm-up call
     C.block(m)
     times, ode = [], []
@@ -136,7 +138,7 @@ def measure(config: Any, kind: str, steps_per_call: int, repeats: int, runs: int
     return {"model": kind, "runs": runs, "batch": d.batch_size, "K": d.K, "H": d.H,
             "hw": cfg.render.height, "recon_every": cfg.model.recon_every,
             "steps_per_call": steps_per_call, "fused": fuse,
-            "sweep": ("map" if sweep_map else "vmap") if sweep else "-",
+            "sweep": ("vmap" if sweep_vmap else "loop") if sweep else "-",
             "trace_s": trace_s,
             "compile_s": compile_s, "step_ms": 1e3 * step_s,
             "windows_per_s": runs * d.batch_size / step_s, "ode_steps": statistics.median(ode),
@@ -158,8 +160,9 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     p.add_argument("--sweep-runs", type=int, default=None,
                    help="also time a vmapped sweep of this many residual runs (0: none)")
     p.add_argument("--models", default="residual,blackbox")
-    p.add_argument("--sweep-batching", choices=("auto", "map", "vmap", "both"), default="auto",
-                   help="a sweep's runs looped or vmapped (auto: looped on accelerators)")
+    p.add_argument("--sweep-batching", choices=("loop", "vmap", "both"), default="loop",
+                   help="a sweep's runs called one after another (the trainer's default on one "
+                        "device) or vmapped into one program")
     p.add_argument("--fuse", choices=("auto", "yes", "no"), default="auto",
                    help="steps of a call in one lax.scan (auto: on accelerators only)")
     args = p.parse_args(argv)
@@ -191,10 +194,10 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         rows.append(measure(cfg, kind, spc, repeats, fuse=fuse))
         print(C.table(rows[-1:], COLUMNS), flush=True)
     if sweep_runs > 1:
-        modes = {"auto": [None], "map": [True], "vmap": [False], "both": [True, False]}
-        for sm in modes[args.sweep_batching]:
+        modes = {"loop": [False], "vmap": [True], "both": [False, True]}
+        for sv in modes[args.sweep_batching]:
             rows.append(measure(cfg, "residual", spc, repeats, runs=sweep_runs, fuse=fuse,
-                                sweep_map=sm))
+                                sweep_vmap=sv))
             print(C.table(rows[-1:], COLUMNS), flush=True)
     return C.report(f"train: fused train calls ({dflt['preset']} preset shapes)", rows,
                     args.out, columns=COLUMNS + ["peak_mem_gb"], notes=[

@@ -252,54 +252,27 @@ def fuse_default() -> bool:
     return jax.default_backend() != "cpu"
 
 
-def sweep_map_default() -> bool:
-    """Whether a sweep loops over the runs on one device (else it vmaps them).
-
-    vmapping a convolution over per-run weights makes it a grouped convolution, which the GPU
-    runs far slower than the plain one: on an H200 three vmapped runs of the experiment's model
-    took 365 ms per step against 35 ms for one run (benchmarks/RESULTS.md), so on accelerators
-    the runs are looped. On XLA:CPU a loop costs what `fuse_default` describes, so CPU vmaps.
-    """
-    return jax.default_backend() != "cpu"
-
-
-def lift_runs(fn: Callable, n_runs: int, n_groups: int, use_map: bool) -> Callable:
-    """fn(state, *shared) for one run -> the same for `n_runs` stacked runs (leading [R] axis).
-
-    The runs are split into `n_groups` blocks of R / n_groups (the mesh's run axis: one block
-    per device group); blocks are vmapped with `spmd_axis_name` so XLA places each on its
-    devices, and within a block the runs are vmapped too (`use_map` False) or looped with
-    `lax.map` (True). Same results either way (to rounding).
-
-    Raises:
-      ValueError: n_runs not a multiple of n_groups.
-    """
-    if n_runs % n_groups:
-        raise ValueError(f"mesh: its run axis ({n_groups} device groups) must divide the "
-                         f"number of runs, got {n_runs} runs")
-    if not use_map:
-        return _vmap_first(fn)
-    inner = n_runs // n_groups
-
+def vmap_runs(fn: Callable) -> Callable:
+    """fn(one run's state, *shared) -> the same over a stacked [R] state, vmapped; the run axis
+    is sharded over the mesh's run axis (`spmd_axis_name`)."""
     def lifted(states, *shared):
-        def block(sb):
-            return jax.lax.map(lambda st: fn(st, *shared), sb)
-
-        if n_groups == 1:
-            return block(states)
-        split = jax.tree_util.tree_map(lambda a: a.reshape((n_groups, inner) + a.shape[1:]),
-                                       states)
-        out = jax.vmap(block, spmd_axis_name=parallel.RUN)(split)
-        return jax.tree_util.tree_map(lambda a: a.reshape((n_runs,) + a.shape[2:]), out)
+        return jax.vmap(lambda st: fn(st, *shared), spmd_axis_name=parallel.RUN)(states)
 
     return lifted
 
 
-def _vmap_first(fn: Callable) -> Callable:
-    """vmap over the first argument only (the others shared); spmd_axis_name shards the
-    vmapped run axis over the mesh's run axis."""
+def loop_runs(fn: Callable, n_runs: int) -> Callable:
+    """fn(one run's state, *shared) -> the same over a stacked [R] state, run after run.
+
+    `fn` is one compiled single-run program, called R times (no recompilation: the runs share
+    shapes, their hyper-parameters are traced values in the state); outputs are restacked.
+    vmapping a convolution over per-run weights makes it a grouped convolution, which the GPU
+    runs far slower: three vmapped runs of the experiment's model took 365 ms per step on an
+    H200 against 35 ms for one run; on a 2-core CPU two vmapped runs of the quick preset's
+    model took 2.2 s per step against 0.31 s for one (benchmarks/RESULTS.md).
+    """
     def lifted(states, *shared):
-        return jax.vmap(lambda st: fn(st, *shared), spmd_axis_name=parallel.RUN)(states)
+        return stack_trees([fn(index_run(states, i), *shared) for i in range(n_runs)])
 
     return lifted
 
@@ -444,7 +417,7 @@ def fit(task: Task, optimizer: Any, state: TrainState, data: Any, *, run_dirs: S
         max_streak: int = 20, progress: bool = True,
         callback: Callable[[dict[str, Any]], None] | None = None,
         stop: StopFlag | None = None, fuse: bool | None = None, mesh: Any = None,
-        sweep_map: bool | None = None) -> tuple[TrainState, list[RunResult]]:
+        sweep_vmap: bool | None = None) -> tuple[TrainState, list[RunResult]]:
     """Trains `state` to `total_steps` in fused calls; logs, evaluates, checkpoints.
 
     Args:
@@ -475,8 +448,9 @@ def fit(task: Task, optimizer: Any, state: TrainState, data: Any, *, run_dirs: S
       mesh: the device mesh (`contactjax.parallel.make_mesh`); default: every device, with the
         sweep's runs spread over the run axis and each batch split over the data axis. One
         device is the 1 x 1 mesh, so there is one code path. Only process 0 writes files.
-      sweep_map: how a sweep's runs share a device (see `lift_runs`): True loops over them
-        (`lax.map`), False vmaps them; default `sweep_map_default()` (loop on accelerators).
+      sweep_vmap: vmap a sweep's runs into one program (`vmap_runs`) instead of calling one
+        compiled single-run program run after run (`loop_runs`). Default: vmap only when the
+        mesh spreads the runs over several device groups (its run axis > 1).
 
     Returns:
       (final state, one RunResult per run).
@@ -500,10 +474,15 @@ def fit(task: Task, optimizer: Any, state: TrainState, data: Any, *, run_dirs: S
                          "data (the default) for a multi-host run")
     call = make_call(task, optimizer, inner, mesh)
     evaluate = make_eval(task)
-    if sweep:
-        use_map = sweep_map_default() if sweep_map is None else sweep_map
-        call = lift_runs(call, n_runs, mesh.shape[parallel.RUN], use_map)
-        evaluate = lift_runs(evaluate, n_runs, mesh.shape[parallel.RUN], use_map)
+    if sweep_vmap is None:
+        sweep_vmap = mesh.shape[parallel.RUN] > 1
+    if sweep and not sweep_vmap and mesh.shape[parallel.RUN] > 1:
+        raise ValueError(f"sweep_vmap=False: the mesh spreads the runs over "
+                         f"{mesh.shape[parallel.RUN]} device groups, which needs the vmapped "
+                         f"sweep; use a mesh with a run axis of 1 to loop over the runs")
+    looped = sweep and not sweep_vmap
+    if sweep and sweep_vmap:
+        call, evaluate = vmap_runs(call), vmap_runs(evaluate)
     state = parallel.put_state(state, mesh, sweep)
     if data is not None:
         data = jax.device_put(data, parallel.replicated(mesh))
@@ -511,6 +490,8 @@ def fit(task: Task, optimizer: Any, state: TrainState, data: Any, *, run_dirs: S
         eval_data = jax.device_put(eval_data, parallel.replicated(mesh))
     call_jit = jax.jit(call, donate_argnums=(0,))
     eval_jit = jax.jit(evaluate)
+    if looped:
+        eval_jit = loop_runs(eval_jit, n_runs)
     logs = [MetricsLog(d / "metrics.jsonl") for d in run_dirs]
     stop = stop if stop is not None else StopFlag()
     total_arr = jnp.asarray(total_steps, jnp.int32)
@@ -563,7 +544,11 @@ def fit(task: Task, optimizer: Any, state: TrainState, data: Any, *, run_dirs: S
         x0 = xs if xs is None or n_programs == 1 else jax.tree_util.tree_map(
             lambda a: a[:inner], xs)
         t0 = time.perf_counter()
-        compiled = call_jit.lower(state, data, x0, total_arr).compile()
+        if looped:  # one single-run program, called for each run
+            compiled = loop_runs(call_jit.lower(index_run(state, 0), data, x0, total_arr)
+                                 .compile(), n_runs)
+        else:
+            compiled = call_jit.lower(state, data, x0, total_arr).compile()
         compile_s = time.perf_counter() - t0
         for lg in logs:
             lg.write({"kind": "event", "step": step, "event": "compiled",
@@ -642,5 +627,5 @@ def _fmt(v: float) -> str:
 
 
 __all__ = ["MetricsLog", "RunResult", "StopFlag", "Task", "TrainState", "fit", "fuse_default",
-           "graceful_signals", "index_run", "init_state", "lift_runs", "make_call", "make_eval",
-           "read_metrics", "stack_trees", "sweep_map_default", "to_host", "tree_all_finite"]
+           "graceful_signals", "index_run", "init_state", "loop_runs", "make_call", "make_eval",
+           "read_metrics", "stack_trees", "to_host", "tree_all_finite", "vmap_runs"]

@@ -2,9 +2,10 @@
 
 A sweep is the cartesian product of the values given for each swept setting, e.g.
 `seeds=5 lr=1e-3,3e-4` is 10 runs. All runs share one compiled program: their parameters,
-optimizer states and hyper-parameters carry a leading [R] axis and the train call is lifted
-over it by `engine.lift_runs`: vmapped over the mesh's run axis (one block of runs per device
-group) and, within a device, looped with `lax.map` on accelerators or vmapped on CPU. Each run
+optimizer states and hyper-parameters carry a leading [R] axis. On a mesh whose run axis is 1
+(one device, or data parallelism only) one compiled single-run program is called for each run
+in turn (`engine.loop_runs`); when the mesh spreads runs over device groups the call is vmapped
+over the run axis (`engine.vmap_runs`). Each run
 writes its own `run_dir/run_000/` (config.json with its own TrainConfig, checkpoint,
 metrics.jsonl), so `contactjax.load(run_dir / "run_000")` works on it as on a single run.
 
@@ -18,12 +19,11 @@ What cannot (`NOT_SWEEPABLE`): anything that changes array shapes or the compile
   step budget, steps, steps_per_call and warmup_steps (the schedule's shape is static).
   Run one sweep per value of those instead.
 
-Cost: vmapping over convolution weights turns each conv into a grouped convolution. On an
-H200 three vmapped runs of the experiment's model took 365 ms per step against 35 ms for one, so
-accelerators loop the runs instead (~R x one run, predicted). On a 2-core CPU (XLA:CPU, jax
-0.10.2, quick preset, 64x64) a 2-run vmapped sweep took 8.2 s per step against 1.3 s for one
-run, and looping is worse still there (a rolled loop): on CPU, prefer separate processes.
-`benchmarks/bench_train.py --sweep-runs R --sweep-batching both` measures both.
+Cost: vmapping over convolution weights turns each conv into a grouped convolution, which is
+why runs are looped where they can be: on an H200 three vmapped runs of the experiment's model
+took 365 ms per step against 35 ms for one run; on a 2-core CPU two vmapped runs of the quick
+preset's model took 2.2 s against 0.31 s for one. `benchmarks/bench_train.py --sweep-runs R
+--sweep-batching both` measures both ways.
 
 Equality with separate runs: a swept run computes the same mathematics as the single run with
 the same settings; XLA may order the batched reductions differently, so results agree to float32

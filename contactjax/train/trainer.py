@@ -124,7 +124,7 @@ def train_task(task: Task, configs: Sequence[Config], run_dirs: Sequence[str | P
                resume: bool = True, progress: bool = True,
                callback: Callable[[dict[str, Any]], None] | None = None,
                stop: StopFlag | None = None, fuse: bool | None = None, mesh: Any = None,
-               sweep_map: bool | None = None) -> tuple[TrainState, list[RunResult]]:
+               sweep_vmap: bool | None = None) -> tuple[TrainState, list[RunResult]]:
     """Trains `task` for each config (one run, or a sweep in one program), resuming where
     possible.
 
@@ -139,7 +139,7 @@ def train_task(task: Task, configs: Sequence[Config], run_dirs: Sequence[str | P
       sweep: train the runs as one program (required when len(configs) > 1).
       resume: continue from existing checkpoints (else an existing checkpoint is an error).
       progress: tqdm bar.
-      callback, stop, fuse, mesh, sweep_map: see engine.fit (mesh default: all devices).
+      callback, stop, fuse, mesh, sweep_vmap: see engine.fit (mesh default: all devices).
 
     Returns:
       (final state, one RunResult per run).
@@ -185,7 +185,7 @@ def train_task(task: Task, configs: Sequence[Config], run_dirs: Sequence[str | P
         steps_per_call=tc.steps_per_call, checkpoint_every=tc.checkpoint_every,
         eval_every=tc.eval_every, save_checkpoint=save, eval_data=eval_data, stream=stream,
         sweep=sweep, max_streak=tc.nan_patience, progress=progress, callback=callback, stop=stop,
-        fuse=fuse, mesh=mesh, sweep_map=sweep_map)
+        fuse=fuse, mesh=mesh, sweep_vmap=sweep_vmap)
 
 
 def raise_if_diverged(results: Sequence[RunResult]) -> None:

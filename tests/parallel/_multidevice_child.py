@@ -17,12 +17,12 @@ from contactjax import parallel  # noqa: E402
 from contactjax.train.trainer import train_task  # noqa: E402
 
 
-def train(configs, mesh, tmp, sweep_map=None):
+def train(configs, mesh, tmp, sweep_vmap=None):
     task = make_task()
     data = make_data(jax.random.PRNGKey(0))
     dirs = [Path(tmp) / f"r{i}" for i in range(len(configs))]
     state, res = train_task(task, configs, dirs, data=data, sweep=len(configs) > 1,
-                            progress=False, mesh=mesh, sweep_map=sweep_map)
+                            progress=False, mesh=mesh, sweep_vmap=sweep_vmap)
     assert all(r.status == "finished" for r in res), res
     return jax.tree_util.tree_map(np.asarray, jax.device_get(state.params)), state
 
@@ -49,12 +49,12 @@ def main():
         out["sweep_run2_data2_vs_1"] = maxdiff(s1, s4)
         out["sweep_mesh"] = dict(parallel.make_mesh(2, devs).shape)
         out["sweep_param_sharding"] = list(st.params["w"].sharding.spec)
-        # 4 runs looped 2 per device group on a 2 x 2 mesh vs vmapped on one device
-        sweep4 = [config(steps=20, steps_per_call=5, lr=lr) for lr in (0.1, 0.03, 0.05, 0.2)]
-        m1, _ = train(sweep4, parallel.make_mesh(4, devs[:1]), tmp + "/e", sweep_map=False)
-        m4, st = train(sweep4, parallel.make_mesh(2, devs), tmp + "/f", sweep_map=True)
-        out["map_runs4_run2_data2_vs_vmap_1"] = maxdiff(m1, m4)
-        out["map_param_sharding"] = list(st.params["w"].sharding.spec)
+        # 3 runs looped one after another, each data-parallel over a 1 x 4 mesh, vs vmapped
+        # on one device
+        sweep3 = [config(steps=20, steps_per_call=5, lr=lr) for lr in (0.1, 0.03, 0.05)]
+        v1, _ = train(sweep3, parallel.make_mesh(3, devs[:1]), tmp + "/e", sweep_vmap=True)
+        l4, _ = train(sweep3, parallel.make_mesh(1, devs), tmp + "/f", sweep_vmap=False)
+        out["loop_runs3_data4_vs_vmap_1"] = maxdiff(v1, l4)
         out["lr_runs_differ"] = maxdiff(jax.tree_util.tree_map(lambda x: x[0], s1),
                                         jax.tree_util.tree_map(lambda x: x[1], s1))
     print("RESULT " + json.dumps(out))

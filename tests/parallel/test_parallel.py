@@ -42,10 +42,8 @@ def test_sweep_over_run_and_data_axes_equals_one_device(multidevice):
     assert multidevice["lr_runs_differ"] > 1e-3  # the two runs really are different runs
 
 
-def test_looped_sweep_on_a_mesh_equals_a_vmapped_one(multidevice):
-    # lift_runs(use_map=True): device groups vmapped over the run axis, runs looped inside.
-    assert multidevice["map_param_sharding"] == ["run"]
-    assert multidevice["map_runs4_run2_data2_vs_vmap_1"] <= 1e-5
+def test_looped_data_parallel_sweep_equals_a_vmapped_one(multidevice):
+    assert multidevice["loop_runs3_data4_vs_vmap_1"] <= 1e-5
 
 
 def test_mesh_shapes_and_errors():
@@ -60,6 +58,20 @@ def test_mesh_shapes_and_errors():
     assert dict(four.shape) == {"run": 2, "data": 2}
     with pytest.raises(ValueError, match="batch_size=3 is invalid for 2 data-parallel devices"):
         parallel.check_batch(four, 3)
+
+
+def test_looping_runs_spread_over_device_groups_is_refused(tmp_path):
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "train"))
+    from _train_helpers import config, make_data, make_task
+
+    from contactjax.train.trainer import train_task
+
+    four = parallel.make_mesh(2, [jax.devices()[0]] * 4)  # run axis 2
+    cfgs = [config(steps=2, steps_per_call=1, lr=lr) for lr in (0.1, 0.2)]
+    with pytest.raises(ValueError, match="sweep_vmap=False: the mesh spreads the runs over 2"):
+        train_task(make_task(), cfgs, [tmp_path / "a", tmp_path / "b"],
+                   data=make_data(jax.random.PRNGKey(0)), sweep=True, progress=False,
+                   mesh=four, sweep_vmap=False)
 
 
 def test_initialize_is_a_no_op_for_one_process_and_checks_its_arguments(monkeypatch):

@@ -1,4 +1,4 @@
-"""Sweeps: the spec parser and a sweep (vmapped or looped over runs) equal to separate runs."""
+"""Sweeps: the spec parser and a sweep (looped over runs or vmapped) equal to separate runs."""
 
 from __future__ import annotations
 
@@ -55,14 +55,14 @@ def test_parse_errors_are_one_line(items, match):
     assert "\n" not in str(e.value)
 
 
-@pytest.mark.parametrize("sweep_map", [False, True], ids=["vmap", "map"])
-def test_sweep_of_two_learning_rates_equals_two_runs(tmp_path, sweep_map):
+@pytest.mark.parametrize("sweep_vmap", [False, True], ids=["loop", "vmap"])
+def test_sweep_of_two_learning_rates_equals_two_runs(tmp_path, sweep_vmap):
     task, data = make_task(), make_data(jax.random.PRNGKey(1))
     base = config(steps=30, checkpoint_every=30)
     cfgs = sweep_configs(base, parse_sweep(["lr=0.1,0.02"]))
     dirs = [tmp_path / "sweep" / run_name(i) for i in range(2)]
     swept, res = train_task(task, cfgs, dirs, data=data, sweep=True, progress=False,
-                            sweep_map=sweep_map)
+                            sweep_vmap=sweep_vmap)
     assert [r.status for r in res] == ["finished", "finished"]
     swept = jax.device_get(swept)
     for i, c in enumerate(cfgs):
