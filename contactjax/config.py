@@ -354,7 +354,9 @@ class ModelConfig:
     depth_scale: float = 0.25
     # Gradient of L^d through the gate c_hat inside the vector field: "full" or "stop".
     gate_grad: Literal["full", "stop"] = "full"
-    # L^d target: "grad" (the proposal) or "stop" (stop_gradient on the encoder's target).
+    # L^d target: "grad" (the proposal's literal loss) or "stop" (stop_gradient on the
+    # encoder's target: lower scale-free rollout error in a small CPU ablation, but L^d itself
+    # can then rise while the latents spread; see experiments/RESULTS.md).
     rollout_target: Literal["grad", "stop"] = "grad"
     # L^d scale: "none" (the proposal) or "variance" (divided by the targets' variance).
     rollout_scale: Literal["none", "variance"] = "none"

@@ -35,7 +35,14 @@ The full objective (`loss_terms`, eq. 20) on a training window `Batch` (CONTRACT
   shrinking every latent towards a constant) is resisted by the decoder terms, which need
   informative latents; "variance" removes the incentive altogether by making L^d scale-free, and
   "stop" removes the encoder's gradient through the target (the encoder is then moved by L^d
-  only through the rollout's start). The trainer measures which trains best.
+  only through the rollout's start). Measured (experiments/rollout_target.py, CPU, quick preset,
+  300 steps, 2 seeds; experiments/RESULTS.md): "stop" + "none" gave the lowest scale-free
+  held-out rollout error (0.54 vs 0.66 for the proposal's "grad") with ~3x the latent spread,
+  and "variance" collapsed the latents (std 0.0015 / 0.035) with either target, its 1/variance
+  gradients outweighing the decoder terms. With "stop", L^d in absolute terms is not minimised
+  by the encoder and can rise while the latents spread out (on one fixed tiny batch it did,
+  ~5x in 60 Adam steps), so "every term falls" holds for "grad" only. The default stays the
+  proposal's "grad" + "none"; "stop" is the option to try first when latents collapse.
 """
 
 from __future__ import annotations

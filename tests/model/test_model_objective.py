@@ -104,8 +104,9 @@ def test_rollout_target_modes_change_only_the_encoder_gradient(setup):
                                                                             adjoint="direct"))
         return jax.grad(lambda p: losses.loss_terms(p, spec, batch)["dynamics"])(p)
 
+    grad = dataclasses.replace(SPEC.model, rollout_target="grad")
     stop = dataclasses.replace(SPEC.model, rollout_target="stop")
-    g_grad, g_stop = jax.jit(lambda p: (dyn_grad(p, SPEC.model), dyn_grad(p, stop)))(params)
+    g_grad, g_stop = jax.jit(lambda p: (dyn_grad(p, grad), dyn_grad(p, stop)))(params)
     enc = lambda g: np.asarray(g["autoencoder"]["encoder"]["out"]["w"])
     assert np.max(np.abs(enc(g_grad) - enc(g_stop))) > 1e-6
     assert np.max(np.abs(enc(g_stop))) > 0  # still through x(t_0)
@@ -128,10 +129,13 @@ def test_batch_shape_errors(setup):
 
 def test_total_loss_directional_derivative_float64(setup):
     params, batch = setup
+    # rollout_target="grad": the objective's true derivative (the default "stop" deliberately
+    # leaves the target's dependence out of the gradient; the test above covers it).
+    spec = dataclasses.replace(SPEC, model=dataclasses.replace(SPEC.model, rollout_target="grad"))
     with enable_x64():
         p64 = jax.tree_util.tree_map(lambda a: jnp.asarray(a, jnp.float64), params)
         b64 = jax.tree_util.tree_map(lambda a: jnp.asarray(a, jnp.float64), batch)
-        f = lambda p: losses.total_loss(losses.loss_terms(p, SPEC, b64), LossWeights())
+        f = lambda p: losses.total_loss(losses.loss_terms(p, spec, b64), LossWeights())
         g = jax.jit(jax.grad(f))(p64)
         rng = np.random.default_rng(5)
         v = jax.tree_util.tree_map(lambda a: jnp.asarray(rng.normal(size=a.shape)), p64)
