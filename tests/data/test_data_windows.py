@@ -135,11 +135,16 @@ def test_make_pools_train_eval_independent_and_excluded_counted():
 
 def test_make_pool_warns_when_object_never_visible():
     cfg = tiny_config(n_traj=2)
-    with pytest.warns(UserWarning, match=r"visible in only 0\.0% of the frames"):
-        device.make_pool(jax.random.key(0), cfg, make_record=make_fake(visible=False))
-    with warnings.catch_warnings():
-        warnings.simplefilter("error")
-        device.make_pool(jax.random.key(0), cfg, make_record=make_fake(visible=True))
+
+    def warned(visible):
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            device.make_pool(jax.random.key(0), cfg, make_record=make_fake(visible=visible))
+        return [str(w.message) for w in caught if issubclass(w.category, UserWarning)]
+
+    hidden = warned(False)
+    assert any("visible in only 0.0% of the frames" in m for m in hidden), hidden
+    assert not any("visible in only" in m for m in warned(True))
 
 
 def test_config_bad_input_raises():

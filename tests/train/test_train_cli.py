@@ -10,13 +10,11 @@ from contactjax.config import preset
 from contactjax.train.commands import build_parser, load_config, run_command, train_command
 
 
-def _fails(capsys, argv, match):
+def _parse_error(capsys, argv):
+    """(exit code, stderr) of parsing argv, which must exit."""
     with pytest.raises(SystemExit) as e:
         build_parser().parse_args(argv)
-    assert e.value.code == 2
-    err = capsys.readouterr().err.strip()
-    assert len(err.splitlines()) == 1, err
-    assert match in err, err
+    return e.value.code, capsys.readouterr().err.strip()
 
 
 @pytest.mark.parametrize("argv, match", [
@@ -33,7 +31,9 @@ def _fails(capsys, argv, match):
     (["run", "--model", "residual"], "unrecognized arguments: --model"),
 ])
 def test_bad_arguments_give_one_line_errors(capsys, argv, match):
-    _fails(capsys, argv, match)
+    code, err = _parse_error(capsys, argv)
+    assert code == 2
+    assert len(err.splitlines()) == 1 and match in err, err
 
 
 @pytest.mark.parametrize("argv, match", [
