@@ -82,12 +82,17 @@ def experiment_config(size: str = "gpu", steps: int | None = None) -> Config:
         )
     else:
         raise ValueError(f"size={size!r} is unknown; expected one of {SIZES}")
-    if steps is not None:
-        cfg = cfg.replace(train=dataclasses.replace(
-            cfg.train, steps=steps, eval_every=min(cfg.train.eval_every, steps),
-            checkpoint_every=min(cfg.train.checkpoint_every, steps),
-            warmup_steps=min(cfg.train.warmup_steps, max(steps - 1, 0))))
-    return cfg
+    return with_steps(cfg, steps)
+
+
+def with_steps(cfg: Config, steps: int | None) -> Config:
+    """`cfg` trained for `steps` steps (None: unchanged), its cadences and warm-up capped."""
+    if steps is None:
+        return cfg
+    return cfg.replace(train=dataclasses.replace(
+        cfg.train, steps=steps, eval_every=min(cfg.train.eval_every, steps),
+        checkpoint_every=min(cfg.train.checkpoint_every, steps),
+        warmup_steps=min(cfg.train.warmup_steps, max(steps - 1, 0))))
 
 
 def eval_config(size: str, horizon_s: float):

@@ -29,25 +29,21 @@ import sys
 import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # the repository root
+sys.path.insert(0, str(Path(__file__).resolve().parent))  # residual_vs_blackbox
 
 VARIANTS = (("grad", "none"), ("stop", "none"), ("grad", "variance"), ("stop", "variance"))
 
 
 def base_config(size: str, steps: int | None):
     """The shared Config (the variants change ModelConfig.rollout_target / rollout_scale)."""
+    from residual_vs_blackbox import experiment_config, with_steps
+
     from contactjax.config import preset
 
     if size == "gpu":
-        from residual_vs_blackbox import experiment_config
-
         return experiment_config("gpu", steps)
-    cfg = preset("quick")
-    if steps is not None:
-        cfg = cfg.replace(train=dataclasses.replace(
-            cfg.train, steps=steps, eval_every=min(cfg.train.eval_every, steps),
-            checkpoint_every=min(cfg.train.checkpoint_every, steps)))
-    return cfg
+    return with_steps(preset("quick"), steps)
 
 
 def last_validation(run_dir: Path) -> dict[str, float]:
@@ -70,7 +66,6 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     if args.seeds < 1:
         p.error(f"--seeds must be >= 1, got {args.seeds}")
-    sys.path.insert(0, str(Path(__file__).resolve().parent))
 
     import jax
     import numpy as np
