@@ -6,6 +6,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from _fd import directional_derivatives
 from jax import enable_x64
 
 from contactjax.config import ModelConfig
@@ -88,16 +89,8 @@ def test_directional_derivative_float64(setup):
             m, f = ae.decode(p, CFG, (16, 16), jnp.tanh(x[:, :4]) + x[:, 4:])
             return jnp.sum(wm * m) + jnp.sum(wf * f)
 
-        g = jax.jit(jax.grad(scalar))(p64)
-        v = jax.tree_util.tree_map(lambda a: jnp.asarray(rng.normal(size=a.shape)), p64)
-        eps = 1e-6
-        shifted = jax.jit(jax.vmap(lambda s: scalar(jax.tree_util.tree_map(
-            lambda a, b: a + s * b, p64, v))))
-        plus, minus = shifted(jnp.array([eps, -eps]))
-        fd = (plus - minus) / (2 * eps)
-        ad = sum(jnp.vdot(a, b) for a, b in zip(jax.tree_util.tree_leaves(g),
-                                                 jax.tree_util.tree_leaves(v), strict=True))
-        np.testing.assert_allclose(float(ad), float(fd), rtol=1e-6)
+        ad, fd, g = directional_derivatives(scalar, p64, rng)
+        np.testing.assert_allclose(ad, fd, rtol=1e-6)
         # every parameter leaf gets a gradient
         for leaf in jax.tree_util.tree_leaves(g):
             assert float(jnp.max(jnp.abs(leaf))) > 0

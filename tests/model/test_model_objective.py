@@ -7,6 +7,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from _fd import directional_derivatives
 from jax import enable_x64
 
 from contactjax.config import LossWeights, ModelConfig, ODEConfig
@@ -136,17 +137,8 @@ def test_total_loss_directional_derivative_float64(setup):
         p64 = jax.tree_util.tree_map(lambda a: jnp.asarray(a, jnp.float64), params)
         b64 = jax.tree_util.tree_map(lambda a: jnp.asarray(a, jnp.float64), batch)
         f = lambda p: losses.total_loss(losses.loss_terms(p, spec, b64), LossWeights())
-        g = jax.jit(jax.grad(f))(p64)
-        rng = np.random.default_rng(5)
-        v = jax.tree_util.tree_map(lambda a: jnp.asarray(rng.normal(size=a.shape)), p64)
-        eps = 1e-6
-        shifted = jax.jit(jax.vmap(lambda s: f(jax.tree_util.tree_map(
-            lambda a, b: a + s * b, p64, v))))
-        plus, minus = shifted(jnp.array([eps, -eps]))
-        fd = (plus - minus) / (2 * eps)
-        ad = sum(jnp.vdot(a, b) for a, b in zip(jax.tree_util.tree_leaves(g),
-                                                 jax.tree_util.tree_leaves(v), strict=True))
-        np.testing.assert_allclose(float(ad), float(fd), rtol=1e-6)
+        ad, fd, _ = directional_derivatives(f, p64, np.random.default_rng(5))
+        np.testing.assert_allclose(ad, fd, rtol=1e-6)
 
 
 def test_every_term_falls_under_adam(setup):
