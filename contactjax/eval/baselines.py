@@ -414,6 +414,67 @@ def fit_sindyc(x: Any, u: Any, *, stride: int = 1, dt: float = 1.0, degree: int 
                           degree=degree, time=time, substeps=substeps)
 
 
+SINDY_THRESHOLDS = (0.02, 0.05, 0.1, 0.2, 0.5)
+
+
+def select_sindyc(x: Any, u: Any, *, stride: int = 1, dt: float = 1.0,
+                  degrees: tuple[int, ...] = (2, 1),
+                  thresholds: tuple[float, ...] = SINDY_THRESHOLDS, val_fraction: float = 0.2,
+                  seed: int = 0, **options: Any) -> tuple[LatentBaseline, dict[str, Any]]:
+    """SINDYc with its library degree and STLSQ threshold picked by held-out rollouts.
+
+    In a learned latent space of tens of dimensions a degree-2 library has hundreds of terms,
+    and a fit that matches the finite-difference derivatives well can still blow up when it is
+    integrated (measured: every 2 s rollout of a 32-d latent diverged with the default threshold).
+    So every (degree, threshold) is fitted on a random (1 - val_fraction) of the windows and
+    rolled out from x(t_0) over the other windows' full length; the setting with the lowest mean
+    squared rollout error wins, a setting with any non-finite rollout is never picked unless all
+    have one (then the one with the most finite windows), and the winner is refitted on all
+    windows.
+
+    Args:
+      x, u, stride, dt: as in `fit_sindyc` ([N, H+1, D] latents, [N, H*S, m] controls).
+      degrees, thresholds: the settings tried. val_fraction: share of windows held out
+        (at least one). seed: the split. options: passed to `fit_sindyc`.
+
+    Returns:
+      (model, info): info = {"degree", "threshold", "val_error" (None if not finite),
+      "finite_fraction", "tried": [(degree, threshold, val_error or None, finite_fraction)]}.
+
+    Raises:
+      ValueError: fewer than 2 windows, an empty grid, or val_fraction outside (0, 1).
+    """
+    x, u = _check_traj(x, u, stride)
+    n = x.shape[0]
+    if n < 2:
+        raise ValueError(f"x: select_sindyc needs >= 2 windows (one to validate on), got {n}")
+    if not degrees or not thresholds:
+        raise ValueError(f"degrees, thresholds: expected non-empty, got {degrees}, {thresholds}")
+    if not 0.0 < val_fraction < 1.0:
+        raise ValueError(f"val_fraction: expected in (0, 1), got {val_fraction}")
+    perm = np.random.default_rng(seed).permutation(n)
+    n_val = min(max(1, int(round(val_fraction * n))), n - 1)
+    val, fit = perm[:n_val], perm[n_val:]
+    x0 = jnp.asarray(x[val, 0], jnp.float32)
+    uv = jnp.asarray(u[val], jnp.float32)
+    tried = []
+    for deg in degrees:
+        for thr in thresholds:
+            mdl = fit_sindyc(x[fit], u[fit], stride=stride, dt=dt, degree=deg, threshold=thr,
+                             **options)
+            xh = np.asarray(_jit_rollout(mdl, x0, uv), np.float64)
+            ok = np.all(np.isfinite(xh), axis=(1, 2))
+            err = float(np.mean(np.sum((xh - x[val]) ** 2, axis=-1))) if ok.all() else None
+            tried.append((deg, thr, err, float(ok.mean())))
+    finite = [t for t in tried if t[2] is not None]
+    best = (min(finite, key=lambda t: t[2]) if finite
+            else max(tried, key=lambda t: t[3]))  # first of the ties: grid order
+    model = fit_sindyc(x, u, stride=stride, dt=dt, degree=best[0], threshold=best[1], **options)
+    info = {"degree": best[0], "threshold": best[1], "val_error": best[2],
+            "finite_fraction": best[3], "tried": tried}
+    return model, info
+
+
 def fit_baseline(kind: str, x: Any, u: Any, *, stride: int, dt: float,
                  **options: Any) -> LatentBaseline:
     """Fits the baseline named `kind` ("dmdc", "edmdc" or "sindyc"); options go to its fitter."""
@@ -500,8 +561,10 @@ def rollout_baseline(model: LatentBaseline, x0: Array, u: Array) -> Array:
     return jnp.concatenate([x0[:, None], jnp.swapaxes(xs, 0, 1)[:, :h]], axis=1)
 
 
+_jit_rollout = jax.jit(rollout_baseline)
+
 __all__ = [
-    "KINDS", "LatentBaseline", "control_blocks", "fit_baseline",
+    "KINDS", "LatentBaseline", "SINDY_THRESHOLDS", "control_blocks", "fit_baseline",
     "fit_dmdc", "fit_edmdc", "fit_sindyc", "fit_sindyc_from_derivatives", "monomial_index",
-    "poly_features", "rollout_baseline", "sindy_rhs", "stlsq",
+    "poly_features", "rollout_baseline", "select_sindyc", "sindy_rhs", "stlsq",
 ]

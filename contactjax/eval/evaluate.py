@@ -76,7 +76,8 @@ class EvalConfig:
     horizon_s: longest rollout horizon (simulated seconds); the window has
       H = ceil(horizon_s / (stride * frame_dt)) intervals.
     n_traj: held-out trajectories per split; starts_per_traj: windows per trajectory (evenly
-      spaced starts). batch_size: windows per jitted evaluation call.
+      spaced starts over the training windows' start range, so held-out windows cover the same
+      phases of a trajectory as training windows). batch_size: windows per jitted evaluation call.
     fit_traj: training-distribution trajectories for the probe and the baselines (rounded up to
       whole sim chunks of DataConfig.shard_traj); fit_starts: windows per fit trajectory.
     baselines: which of "dmdc", "edmdc", "sindyc" to fit; edmd_dictionary: "poly" (degree-2
@@ -85,6 +86,8 @@ class EvalConfig:
     max_steps_per_interval: the ODE step budget of a rollout is at least this many steps per
       frame interval (the trained config's budget is sized for its training horizon).
     video: write one GIF per model kind of the first in-distribution window.
+    sindy_select: pick SINDYc's degree and threshold on held-out training windows
+      (`baselines.select_sindyc`) instead of fitting its defaults.
     """
 
     horizon_s: float = 2.0
@@ -99,6 +102,7 @@ class EvalConfig:
     ood: OODConfig | None = OODConfig()
     max_steps_per_interval: int = 16
     video: bool = True
+    sindy_select: bool = True
 
     def __post_init__(self):
         o = "EvalConfig"
@@ -144,7 +148,12 @@ def split_configs(config: Config, ecfg: EvalConfig) -> dict[str, Config]:
     """The Config of each held-out split: long enough trajectories for the evaluation horizon."""
     h = eval_horizon(config, ecfg.horizon_s)
     d = config.data
-    n_frames = (d.K - 1 + h) * d.stride + 1 + (ecfg.starts_per_traj - 1) * d.stride
+    # Window starts span the training windows' start range (frames (K-1)S .. T-1-HS of the
+    # training length T): the scripted pushes accelerate hardest right after frame 0, so windows
+    # that all start there would measure an easier or harder phase than training sampled.
+    train_hi = max(d.n_frames - 1 - d.H * d.stride, (d.K - 1) * d.stride)
+    n_frames = max(train_hi + h * d.stride + 1,
+                   (d.K - 1 + h) * d.stride + 1 + (ecfg.starts_per_traj - 1) * d.stride)
     # held-out keys need not match any training chunking: simulate no more than n_traj
     data = dataclasses.replace(d, H=h, n_frames=max(n_frames, d.K * d.stride + 1),
                                batch_size=ecfg.batch_size,
@@ -183,8 +192,9 @@ def simulate_record(config: Config, key: Array, n_traj: int,
 def pose_targets_from_record(rec: dict[str, np.ndarray], sim: SimConfig) -> np.ndarray:
     """The probe targets [n, T, 9] (`probes.TARGET_NAMES`) from a record's qpos.
 
-    Object 0's free joint gives its position and orientation; the pusher's slide and hinge
-    joints its state (addresses from `sim.scene.build_scene`).
+    Object 0's free joint gives its position and orientation (its yaw as n yaw, n its kind's
+    `probes.yaw_symmetry`); the pusher's slide and hinge joints its state (addresses from
+    `sim.scene.build_scene`).
     """
     from contactjax.sim.scene import build_scene
 
@@ -194,7 +204,8 @@ def pose_targets_from_record(rec: dict[str, np.ndarray], sim: SimConfig) -> np.n
     pusher = np.concatenate([q[..., np.asarray(scene.pusher_qpos_adr)],
                              q[..., [scene.finger_qpos_adr]]], axis=-1)
     return np.asarray(pr.pose_targets(jnp.asarray(q[..., a:a + 3]),
-                                      jnp.asarray(q[..., a + 3:a + 7]), jnp.asarray(pusher)))
+                                      jnp.asarray(q[..., a + 3:a + 7]), jnp.asarray(pusher),
+                                      pr.yaw_symmetry(sim.objects[0].kind)))
 
 
 @dataclass
@@ -352,12 +363,14 @@ def _weighted_confusion(prob: Array, label: Array, w: Array) -> dict[str, Array]
     return {"tp": f(p & g), "fp": f(p & ~g), "fn": f(~p & g), "tn": f(~p & ~g)}
 
 
-@functools.partial(jax.jit, static_argnames=("spec",))
+@functools.partial(jax.jit, static_argnames=("spec", "yaw_symmetry"))
 def rollout_sums(params: PyTree, spec: Any, batch: Any, targets: Array, x_true: Array,
-                 x_hat: Array, probe: pr.LinearProbe, valid: Array) -> dict[str, Array]:
+                 x_hat: Array, probe: pr.LinearProbe, valid: Array,
+                 yaw_symmetry: int = 1) -> dict[str, Array]:
     """Per-horizon sums of every metric of a rolled-out latent x_hat [B, H+1, 2d].
 
     valid: [B] 1 for real windows, 0 for the padding of a short last batch.
+    yaw_symmetry: the object's `probes.yaw_symmetry` (as the targets were made).
 
     Returns:
       {metric: [H+1] weighted sums, metric + "/w": [H+1] weights, "tp"/"fp"/"fn"/"tn": [H+1],
@@ -386,7 +399,7 @@ def rollout_sums(params: PyTree, spec: Any, batch: Any, targets: Array, x_true: 
         add(f"epe_{s}", r.flow_epe, r.flow_weight)
     prob = jax.nn.sigmoid(contact_logits(params, spec, xs))
     out.update(_weighted_confusion(prob, batch["contact"], w))
-    errs = pr.pose_errors(pr.apply_probe(probe, xs), targets)
+    errs = pr.pose_errors(pr.apply_probe(probe, xs), targets, yaw_symmetry)
     for k, v in errs.items():
         add(k, v)
     out["finite"] = jnp.sum(finite)
@@ -394,9 +407,9 @@ def rollout_sums(params: PyTree, spec: Any, batch: Any, targets: Array, x_true: 
     return out
 
 
-@functools.partial(jax.jit, static_argnames=("spec",))
+@functools.partial(jax.jit, static_argnames=("spec", "yaw_symmetry"))
 def encoded_sums(params: PyTree, spec: Any, batch: Any, targets: Array, x_true: Array,
-                 probe: pr.LinearProbe, valid: Array) -> dict[str, Array]:
+                 probe: pr.LinearProbe, valid: Array, yaw_symmetry: int = 1) -> dict[str, Array]:
     """Sums over all (valid) window times of the classifier and probe on encoder latents."""
     from contactjax.model.model import contact_logits
 
@@ -407,7 +420,7 @@ def encoded_sums(params: PyTree, spec: Any, batch: Any, targets: Array, x_true: 
     out = {k: v[0] for k, v in c.items()}
     out["contact_pos"] = jnp.sum(w * batch["contact"])
     out["n_times"] = jnp.sum(w)
-    errs = pr.pose_errors(pr.apply_probe(probe, x_true), targets)
+    errs = pr.pose_errors(pr.apply_probe(probe, x_true), targets, yaw_symmetry)
     for k in ("object_pos_cm", "object_yaw_deg", "pusher_pos_cm"):
         out[k] = jnp.sum(w * errs[k])
     out["x_sum"] = jnp.sum(w[..., None] * x_true, axis=(0, 1))
@@ -435,8 +448,10 @@ def _finish_rollout(acc: dict[str, np.ndarray], latent_scale: float) -> dict[str
                                 np.nan).tolist()
     ph["latent_err_rel"] = (np.asarray(ph["latent_err"]) / max(latent_scale, 1e-12)).tolist()
     conf = mt.Confusion(*(jnp.asarray(acc[k]) for k in ("tp", "fp", "fn", "tn")))
+    counted = sum(acc[k] for k in ("tp", "fp", "fn", "tn")) > 0
     for k, v in mt.classification_scores(conf).items():
-        ph[f"contact_{_SHORT.get(k, k)}"] = np.asarray(v).tolist()
+        # no finite window at a horizon: no score (not the empty confusion's conventions)
+        ph[f"contact_{_SHORT.get(k, k)}"] = np.where(counted, np.asarray(v), np.nan).tolist()
     sc = {"diverged_fraction": float(1.0 - acc["finite"] / max(acc["windows"], 1.0)),
           "n_windows": float(acc["windows"])}
     return {"per_horizon": ph, "scalars": sc}
@@ -533,17 +548,29 @@ def encode_windows(run: LoadedRun, ws: WindowSet, batch_size: int) -> np.ndarray
 
 
 def fit_in_latent_space(run: LoadedRun, ws: WindowSet, ecfg: EvalConfig
-                        ) -> tuple[pr.LinearProbe, dict[str, bl.LatentBaseline]]:
-    """The pose probe and the baselines, fitted on this run's latents of training windows."""
+                        ) -> tuple[pr.LinearProbe, dict[str, bl.LatentBaseline],
+                                   dict[str, dict[str, float]]]:
+    """The pose probe and the baselines, fitted on this run's latents of training windows.
+
+    Returns (probe, {kind: baseline}, {kind: scalars describing the fit, e.g. SINDYc's picked
+    degree and threshold}).
+    """
     x = encode_windows(run, ws, ecfg.batch_size)
     probe = pr.fit_linear_probe(x.reshape(-1, x.shape[-1]),
                                 ws.targets.reshape(-1, ws.targets.shape[-1]))
     cfg = run.config
     options = {"edmdc": {"dictionary": ecfg.edmd_dictionary}}
-    fitted = {k: bl.fit_baseline(k, x, ws.batch.u, stride=cfg.data.stride, dt=cfg.sim.frame_dt,
-                                 **options.get(k, {}))
-              for k in ecfg.baselines}
-    return probe, fitted
+    fitted, notes = {}, {}
+    for k in ecfg.baselines:
+        if k == "sindyc" and ecfg.sindy_select:
+            fitted[k], info = bl.select_sindyc(x, ws.batch.u, stride=cfg.data.stride,
+                                               dt=cfg.sim.frame_dt)
+            notes[k] = {"sindy_degree": float(info["degree"]),
+                        "sindy_threshold": float(info["threshold"])}
+        else:
+            fitted[k] = bl.fit_baseline(k, x, ws.batch.u, stride=cfg.data.stride,
+                                        dt=cfg.sim.frame_dt, **options.get(k, {}))
+    return probe, fitted, notes
 
 
 def evaluate_run(run: LoadedRun, ecfg: EvalConfig, fit_ws: WindowSet,
@@ -563,9 +590,10 @@ def evaluate_run(run: LoadedRun, ecfg: EvalConfig, fit_ws: WindowSet,
       numpy arrays of the first in-distribution window (removed before writing JSON).
     """
     cfg = run.config
-    probe, fitted = fit_in_latent_space(run, fit_ws, ecfg)
+    probe, fitted, notes = fit_in_latent_space(run, fit_ws, ecfg)
     h = eval_horizon(cfg, ecfg.horizon_s)
     s = cfg.data.stride
+    n_sym = pr.yaw_symmetry(cfg.sim.objects[0].kind)
     # only the rollout needs the longer step budget; everything else keeps the run's spec (and
     # so shares its compiled programs)
     ode_spec = _eval_spec(run.spec, h * s, ecfg.max_steps_per_interval)
@@ -583,20 +611,21 @@ def evaluate_run(run: LoadedRun, ecfg: EvalConfig, fit_ws: WindowSet,
         status_bad = 0
         for bi, (b, t, valid) in enumerate(_batches(ws, ecfg.batch_size)):
             x_true = encode_times(run.params, spec, b["frames"])
-            enc_acc = _add(enc_acc, encoded_sums(run.params, spec, b, t, x_true, probe, valid))
+            enc_acc = _add(enc_acc, encoded_sums(run.params, spec, b, t, x_true, probe, valid,
+                                                 n_sym))
             for name, hard in variants:
                 x_hat, status = model_rollout(run.params, ode_spec, x_true[:, 0], b["u"],
                                               b["dt"], s, hard)
                 status_bad += int(np.asarray(status) != 0)
                 accs[name] = _add(accs.get(name), rollout_sums(run.params, spec, b, t, x_true,
-                                                               x_hat, probe, valid))
+                                                               x_hat, probe, valid, n_sym))
                 if bi == 0 and split == "in_distribution" and not hard and ecfg.video:
                     result["_video"] = _video_payload(run, spec, b, x_hat)
             for kind, model in fitted.items():
                 x_hat = _rollout_baseline(model, x_true[:, 0], b["u"])
                 name = f"{BASELINE_LABELS[kind]} @ {run.kind}"
                 accs[name] = _add(accs.get(name), rollout_sums(run.params, spec, b, t, x_true,
-                                                               x_hat, probe, valid))
+                                                               x_hat, probe, valid, n_sym))
             if tick is not None:
                 tick(1)
         enc, scale = _finish_encoded(enc_acc)
@@ -606,6 +635,9 @@ def evaluate_run(run: LoadedRun, ecfg: EvalConfig, fit_ws: WindowSet,
             if name == run.kind or name.startswith(f"{run.kind} (hard"):
                 rec["scalars"].update(enc)
                 rec["scalars"]["ode_failed_batches"] = float(status_bad)
+            for kind, note in notes.items():
+                if name == f"{BASELINE_LABELS[kind]} @ {run.kind}":
+                    rec["scalars"].update(note)
             out[name] = rec
         result["splits"][split] = out
     return result

@@ -67,6 +67,8 @@ SCALAR_LABELS = {
     "pusher_pos_cm_encoded": "probe pusher position error on encoded latents (cm)",
     "latent_scale": "latent variance (mean squared distance from the mean)",
     "n_windows": "evaluated windows",
+    "sindy_degree": "SINDYc library degree (picked on held-out training windows)",
+    "sindy_threshold": "SINDYc STLSQ threshold (picked likewise)",
 }
 
 
@@ -291,6 +293,9 @@ def markdown_report(agg: Mapping[str, Any], targets: Sequence[Mapping[str, Any]]
                     continue
                 m = e["per_horizon"][metric]
                 cells = [_cell(m["mean"][i], m["lo"][i], m["hi"][i]) for i in idx]
+                div = e["scalars"].get("diverged_fraction", {}).get("mean")
+                if div is not None and div >= 1.0:  # say why there is no value
+                    cells = ["diverged" if c == "n/a" else c for c in cells]
                 lines.append(f"| {var} | {label}{f' ({unit})' if unit else ''} | " +
                              " | ".join(cells) + " |")
         lines += ["", "| model | " + " | ".join(SCALAR_LABELS) + " |",

@@ -1,5 +1,7 @@
 """DMDc, eDMDc and SINDYc recover known systems."""
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -96,9 +98,8 @@ def test_stlsq_recovers_sparse_coefficients_from_exact_derivatives():
     np.testing.assert_allclose(fit["xi"], true, atol=1e-10)
 
 
-def test_sindyc_from_trajectories_recovers_the_vector_field_and_rolls_out():
-    rng = np.random.default_rng(3)
-    n, h, dt = 12, 40, 0.02
+def _sparse_trajectories(n, h, dt, seed):
+    rng = np.random.default_rng(seed)
     u = rng.uniform(-1, 1, (n, h, 1))
     x = np.zeros((n, h + 1, 2))
     x[:, 0] = rng.uniform(-1, 1, (n, 2))
@@ -106,6 +107,13 @@ def test_sindyc_from_trajectories_recovers_the_vector_field_and_rolls_out():
         sol = solve_ivp(lambda t, y, j=j: _sparse_rhs(y.reshape(n, 2), u[:, j]).ravel(), (0, dt),
                         x[:, j].ravel(), rtol=1e-11, atol=1e-12)
         x[:, j + 1] = sol.y[:, -1].reshape(n, 2)
+    return x, u
+
+
+def test_sindyc_from_trajectories_recovers_the_vector_field_and_rolls_out():
+    rng = np.random.default_rng(3)
+    n, h, dt = 12, 40, 0.02
+    x, u = _sparse_trajectories(n, h, dt, 3)
     mdl = BL.fit_sindyc(x, u, dt=dt, degree=2, threshold=0.02, substeps=2)
     pts = rng.uniform(-0.8, 0.8, (50, 2))
     up = rng.uniform(-1, 1, (50, 1))
@@ -117,6 +125,38 @@ def test_sindyc_from_trajectories_recovers_the_vector_field_and_rolls_out():
     disc = BL.fit_sindyc(x, u, dt=dt, time="discrete", threshold=1e-4)
     xd = rollout(disc, jnp.asarray(x[:, 0], jnp.float32), jnp.asarray(u, jnp.float32))
     assert np.abs(np.asarray(xd) - x).max() < 0.02
+
+
+def test_select_sindyc_picks_the_library_that_predicts_held_out_rollouts():
+    dt = 0.02
+    x, u = _sparse_trajectories(12, 40, dt, 4)
+    mdl, info = BL.select_sindyc(x, u, dt=dt, thresholds=(0.02, 0.2))
+    # the x1 x2 term needs the quadratic library: every degree-1 fit predicts worse
+    assert info["degree"] == 2 and len(info["tried"]) == 4
+    errs = [t[2] for t in info["tried"]]
+    assert info["val_error"] == min(errs) and max(errs[2:]) > 10 * info["val_error"]
+    xh = rollout(mdl, jnp.asarray(x[:, 0], jnp.float32), jnp.asarray(u, jnp.float32))
+    assert np.abs(np.asarray(xh) - x).max() < 0.03
+
+
+def test_select_sindyc_never_picks_a_diverging_fit(monkeypatch):
+    dt = 0.02
+    x, u = _sparse_trajectories(12, 40, dt, 5)
+    real = BL.fit_sindyc
+
+    def fit(x, u, **kw):
+        mdl = real(x, u, **kw)
+        if kw["threshold"] == 0.02 and x.shape[0] < 12:  # a fit that blows up when integrated
+            xi = np.zeros(mdl.params["xi"].shape, np.float32)
+            xi[4, 0] = 100.0  # dx1/dt = 100 x1^2 (x1 standardised): finite-time blow-up
+            mdl = dataclasses.replace(mdl, params=dict(mdl.params, xi=jnp.asarray(xi)))
+        return mdl
+
+    monkeypatch.setattr(BL, "fit_sindyc", fit)
+    _, info = BL.select_sindyc(x, u, dt=dt, degrees=(2,), thresholds=(0.02, 0.2))
+    bad = info["tried"][0]
+    assert bad[1] == 0.02 and bad[2] is None and bad[3] < 1.0
+    assert info["threshold"] == 0.2 and info["val_error"] is not None
 
 
 def test_errors():

@@ -174,6 +174,9 @@ def test_diverged_rollouts_are_excluded_and_counted(results):
     none = ev.rollout_sums(run.params, run.spec, b, t, x, x_bad, probe, jnp.zeros(5))
     out = ev._finish_rollout({k: np.asarray(v) for k, v in none.items()}, 1.0)
     assert math.isnan(out["per_horizon"]["iou_e"][0])
+    # no window left: no contact score either (not the empty confusion matrix's 0 / 1)
+    for k in ("contact_acc", "contact_precision", "contact_recall", "contact_f1"):
+        assert all(math.isnan(v) for v in out["per_horizon"][k]), k
 
 
 def test_report_builds_from_tiny_runs(results, tmp_path):
@@ -212,8 +215,9 @@ def test_pose_targets_from_record_read_the_scene_joints():
     for i, name in enumerate(("x", "y", "z", "yaw", "finger")):
         q[..., m.jnt_qposadr[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, name)]] = 0.1 * (i + 1)
     y = ev.pose_targets_from_record({"qpos": q}, sim)
-    np.testing.assert_allclose(y[0, 0], [0.1, -0.05, math.cos(yaw), math.sin(yaw), 0.1, 0.2, 0.3,
-                                         0.4, 0.5], atol=1e-6)
+    # the default object is a box: its image repeats every 180 deg of yaw, the probe reads 2 yaw
+    np.testing.assert_allclose(y[0, 0], [0.1, -0.05, math.cos(2 * yaw), math.sin(2 * yaw), 0.1,
+                                         0.2, 0.3, 0.4, 0.5], atol=1e-6)
 
 
 def test_make_windows_matches_the_data_stage_reader():
@@ -253,6 +257,13 @@ def test_split_configs_and_ood():
     assert sc["ood"].sim.objects[0].friction_range == e.ood.friction_range
     assert sc["ood"].render == cfg.render and sc["ood"].sim.timestep == cfg.sim.timestep
     assert "ood" not in ev.split_configs(cfg, dataclasses.replace(e, ood=None))
+    # longer training trajectories: held-out windows start anywhere training windows could
+    long = cfg.replace(data=dataclasses.replace(cfg.data, n_frames=30, stride=2))
+    d = ev.split_configs(long, dataclasses.replace(e, starts_per_traj=3))["in_distribution"].data
+    train_hi = 30 - 1 - H * 2
+    assert d.H == 40 and d.n_frames == train_hi + 40 * 2 + 1
+    from contactjax.data.windows import start_range
+    assert start_range(d.n_frames, d) == ((K - 1) * 2, train_hi)
 
 
 def test_errors(tmp_path):

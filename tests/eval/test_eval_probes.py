@@ -59,6 +59,28 @@ def test_pose_targets_and_errors():
     assert float(e["finger_deg"]) == pytest.approx(3.0, rel=1e-4)
 
 
+@pytest.mark.parametrize("n", [1, 2])
+def test_yaw_error_respects_the_object_symmetry(n):
+    yaw = np.linspace(-3.0, 3.0, 7)
+    quat = lambda a: jnp.stack([jnp.cos(a / 2), 0 * a, 0 * a, jnp.sin(a / 2)], axis=-1)
+    pos, qpos = jnp.zeros((7, 3)), jnp.zeros((7, 5))
+    y = P.pose_targets(pos, quat(jnp.asarray(yaw)), qpos, n)
+    for off, want in ((0.2, 0.2), (math.pi, 0.0 if n == 2 else math.pi),
+                      (math.pi + 0.3, 0.3 if n == 2 else math.pi - 0.3)):
+        y_hat = P.pose_targets(pos, quat(jnp.asarray(yaw + off)), qpos, n)
+        np.testing.assert_allclose(P.pose_errors(y_hat, y, n)["object_yaw_deg"],
+                                   math.degrees(want), atol=2e-3)
+    assert P.yaw_symmetry("box") == 2 and P.yaw_symmetry("mesh") == 1
+
+
+def test_sphere_yaw_is_unobservable():
+    y = P.pose_targets(jnp.zeros(3), jnp.array([1.0, 0, 0, 0]), jnp.zeros(5),
+                       P.yaw_symmetry("sphere"))
+    assert math.isnan(float(P.pose_errors(y, y, 0)["object_yaw_deg"]))
+    with pytest.raises(ValueError, match="kind"):
+        P.yaw_symmetry("torus")
+
+
 def test_errors():
     with pytest.raises(ValueError, match="same N"):
         P.fit_linear_probe(np.zeros((3, 2)), np.zeros((4, 1)))
