@@ -388,7 +388,12 @@ def rollout_sums(params: PyTree, spec: Any, batch: Any, targets: Array, x_true: 
         out[name] = jnp.sum(jnp.where(ww > 0, v, 0.0) * ww, axis=0)
         out[name + "/w"] = jnp.sum(ww, axis=0)
 
-    add("latent_err", mt.latent_rollout_error(x_true, xs))
+    err = mt.latent_rollout_error(x_true, xs)
+    add("latent_err", err)
+    # the proposal's question: does the gate help where it should, in contact or in free motion?
+    # (split by the ground-truth contact label at each window time)
+    add("latent_err_contact", err, batch["contact"])
+    add("latent_err_free", err, 1.0 - batch["contact"])
     dec = decode(params, spec, xs)
     for s in ("m", "e"):
         r = mt.reconstruction_metrics(dec[f"mask_{s}"], dec[f"flow_{s}"], batch[f"mask_{s}"],
@@ -446,7 +451,9 @@ def _finish_rollout(acc: dict[str, np.ndarray], latent_scale: float) -> dict[str
             # NaN where no window defines the value (e.g. every rollout diverged)
             ph[name] = np.where(acc[k] > 0, acc[name] / np.maximum(acc[k], 1e-12),
                                 np.nan).tolist()
-    ph["latent_err_rel"] = (np.asarray(ph["latent_err"]) / max(latent_scale, 1e-12)).tolist()
+    for k in ("", "_contact", "_free"):
+        ph[f"latent_err_rel{k}"] = (np.asarray(ph[f"latent_err{k}"])
+                                    / max(latent_scale, 1e-12)).tolist()
     conf = mt.Confusion(*(jnp.asarray(acc[k]) for k in ("tp", "fp", "fn", "tn")))
     counted = sum(acc[k] for k in ("tp", "fp", "fn", "tn")) > 0
     for k, v in mt.classification_scores(conf).items():

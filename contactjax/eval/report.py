@@ -33,6 +33,10 @@ SPLIT_TITLES = {"in_distribution": "In distribution (held-out trajectories, trai
 METRICS: dict[str, tuple[str, str, bool]] = {
     "latent_err": ("latent rollout error, squared distance (eq. 19)", "latent units^2", True),
     "latent_err_rel": ("latent rollout error / latent variance", "", True),
+    "latent_err_contact": ("latent rollout error at times in contact", "latent units^2", True),
+    "latent_err_free": ("latent rollout error at times in free motion", "latent units^2", True),
+    "latent_err_rel_contact": ("latent rollout error / variance, in contact", "", True),
+    "latent_err_rel_free": ("latent rollout error / variance, free motion", "", True),
     "mask_ce_m": ("manipulator mask cross-entropy", "nats/px", True),
     "mask_ce_e": ("object mask cross-entropy", "nats/px", True),
     "iou_m": ("manipulator mask IoU", "", False),
@@ -51,7 +55,8 @@ METRICS: dict[str, tuple[str, str, bool]] = {
     "pusher_yaw_deg": ("probe: pusher yaw error", "deg", True),
     "finger_deg": ("probe: finger angle error", "deg", True),
 }
-TABLE_METRICS = ("latent_err", "latent_err_rel", "iou_m", "iou_e", "mask_ce_e", "epe_m", "epe_e",
+TABLE_METRICS = ("latent_err", "latent_err_rel", "latent_err_rel_contact", "latent_err_rel_free",
+                 "iou_m", "iou_e", "mask_ce_e", "epe_m", "epe_e",
                  "flow_mse_e", "contact_f1", "object_pos_cm", "object_yaw_deg", "pusher_pos_cm")
 PLOT_METRICS = ("latent_err_rel", "latent_err", "iou_e", "iou_m", "epe_e", "epe_m",
                 "contact_f1", "object_pos_cm", "object_yaw_deg", "pusher_pos_cm")

@@ -119,6 +119,12 @@ def test_metrics_against_an_independent_recomputation(results):
     err = np.sum((np.asarray(x_hat) - x) ** 2, axis=-1).mean(axis=0)
     np.testing.assert_allclose(ph["latent_err"], err, rtol=1e-4, atol=1e-9)
     assert ph["latent_err"][0] == 0.0
+    # the same error split by the ground-truth contact label at each window time
+    e_w = np.sum((np.asarray(x_hat) - x) ** 2, axis=-1)
+    c = ws.batch.contact
+    for name, w in (("latent_err_contact", c), ("latent_err_free", 1.0 - c)):
+        want = np.where(w.sum(0) > 0, (e_w * w).sum(0) / np.maximum(w.sum(0), 1e-12), np.nan)
+        np.testing.assert_allclose(ph[name], want, rtol=1e-4, atol=1e-9)
     pred = np.asarray(dec["mask_e"]) > 0
     gt = ws.batch.mask_e > 0
     inter = (pred & gt).sum(axis=(-2, -1))
