@@ -40,6 +40,15 @@ Design decisions:
 - Hard gating 1{ĉ > 0.5} (ModelConfig.hard_gate or the `hard_gate` argument) is for
   evaluation: it makes the vector field discontinuous (the proposal's eq. 10) and has zero
   gradient with respect to the classifier.
+- The residual field's MLPs are evaluated as ONE stacked MLP (`pack` / `packed_field`; the
+  parameters keep their per-MLP layout): each reads its inputs from [x_m, x_e, u] through a
+  first-layer weight that is zero on the entries it does not see, and the layers after the first
+  are batched matmuls over the MLPs (the classifier joins them when classifier_width ==
+  mlp_width, its 1 output padded with zero columns). Same maths, but 3 matmul kernels per
+  evaluation instead of 15: inside the ODE solver these tiny matmuls are launch-bound, and the
+  residual model's training step was 57 ms against the black box's 24 ms (one MLP) at the
+  experiment's shapes on an H100 and an H200 (experiments/RESULTS.md). `rollout` packs once per
+  solve, outside the solver's loop.
 """
 
 from __future__ import annotations
@@ -48,6 +57,7 @@ import math
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from contactjax._types import Array, PRNGKey, PyTree
 from contactjax.config import ModelConfig
@@ -171,6 +181,91 @@ def contact_logits(params: PyTree, cfg: ModelConfig, x: Array) -> Array:
     return apply_mlp(params["classifier"], x, cfg.classifier_width, cfg.mlp_depth, 1)[..., 0]
 
 
+_VF_NAMES = ("f_m", "f_e", "r_m", "r_e")
+
+
+def _input_index(cfg: ModelConfig, name: str) -> np.ndarray:
+    """Positions in [x_m, x_e, u] of an MLP's inputs, in the order it reads them."""
+    d, nu = cfg.latent_dim, cfg.control_dim
+    x_m, x_e, u = np.arange(d), np.arange(d, 2 * d), np.arange(2 * d, 2 * d + nu)
+    return {"f_m": np.concatenate([x_m, u]), "f_e": x_e, "r_m": np.arange(2 * d + nu),
+            "r_e": np.arange(2 * d + nu), "classifier": np.arange(2 * d)}[name]
+
+
+def _packs_classifier(cfg: ModelConfig) -> bool:
+    return cfg.classifier_width == cfg.mlp_width
+
+
+def pack(params: PyTree, cfg: ModelConfig) -> PyTree:
+    """The vector field's parameters as one stacked MLP (residual kind; black box: unchanged).
+
+    Differentiable (gradients flow back to `params`' per-MLP layout).
+
+    Returns, for the residual kind with K stacked MLPs (f_m, f_e, r_m, r_e and, when
+    classifier_width == mlp_width, the classifier) and L = mlp_depth:
+      {"w0": [2d + nu, K, W], "b0": [K, W], "w": L arrays [K, a, b], "b": L arrays [K, b],
+       "classifier": the classifier's own params, only when it is not stacked}, with W =
+      mlp_width; the last layer's outputs are padded to d (the classifier's logit is column 0).
+    """
+    if cfg.kind != "residual":
+        return params
+    d, nu = cfg.latent_dim, cfg.control_dim
+    names = _VF_NAMES + (("classifier",) if _packs_classifier(cfg) else ())
+    layers = [f"dense{i}" for i in range(cfg.mlp_depth)] + ["out"]
+
+    def weights(name, layer):
+        w, b = params[name][layer]["w"], params[name][layer]["b"]
+        if layer == "out" and w.shape[1] < d:  # the classifier's logit, padded with zeros
+            w = jnp.pad(w, ((0, 0), (0, d - w.shape[1])))
+            b = jnp.pad(b, (0, d - b.shape[0]))
+        return w, b
+
+    first = [weights(n, layers[0]) for n in names]
+    w0 = jnp.stack([jnp.zeros((2 * d + nu, w.shape[1]), w.dtype).at[_input_index(cfg, n)].set(w)
+                    for n, (w, _) in zip(names, first, strict=True)], axis=1)
+    rest = [[weights(n, layer) for n in names] for layer in layers[1:]]
+    out = {"w0": w0, "b0": jnp.stack([b for _, b in first]),
+           "w": [jnp.stack([w for w, _ in ws]) for ws in rest],
+           "b": [jnp.stack([b for _, b in ws]) for ws in rest]}
+    if not _packs_classifier(cfg):
+        out["classifier"] = params["classifier"]
+    return out
+
+
+def _apply_packed(packed: PyTree, xu: Array) -> Array:
+    """The stacked tanh MLP: [..., 2d + nu] -> [K, ..., d]."""
+    h = jnp.einsum("...i,ikn->k...n", xu, packed["w0"])
+    h = h + packed["b0"].reshape(packed["b0"].shape[:1] + (1,) * (h.ndim - 2) + (-1,))
+    for w, b in zip(packed["w"], packed["b"], strict=True):
+        h = jnp.tanh(h)
+        h = jnp.einsum("k...a,kab->k...b", h, w) + b.reshape(b.shape[:1] + (1,) * (h.ndim - 2)
+                                                            + (-1,))
+    return h
+
+
+def packed_field(packed: PyTree, cfg: ModelConfig, x: Array, u: Array,
+                 hard_gate: bool | None = None) -> Array:
+    """`vector_field` from `pack(params, cfg)`: the same values, fewer kernels."""
+    d = cfg.latent_dim
+    lead = jnp.broadcast_shapes(x.shape[:-1], u.shape[:-1])
+    x = jnp.broadcast_to(x, lead + x.shape[-1:])
+    u = jnp.broadcast_to(u, lead + u.shape[-1:]).astype(x.dtype)
+    xu = jnp.concatenate([x, u], axis=-1)
+    if cfg.kind == "blackbox":
+        return apply_mlp(packed["f"], xu, blackbox_width(cfg), cfg.mlp_depth, 2 * d)
+    o = _apply_packed(packed, xu)  # [K, ..., d]: f_m, f_e, r_m, r_e (, classifier)
+    logit = (o[4, ..., :1] if _packs_classifier(cfg)
+             else contact_logits(packed, cfg, x)[..., None])
+    hard = cfg.hard_gate if hard_gate is None else hard_gate
+    if hard:
+        c = (logit > 0.0).astype(x.dtype)  # 1{sigmoid(logit) > 0.5}
+    else:
+        c = jax.nn.sigmoid(logit)
+        if cfg.gate_grad == "stop":
+            c = jax.lax.stop_gradient(c)
+    return jnp.concatenate([o[0] + c * o[2], o[1] + c * o[3]], axis=-1)
+
+
 def vector_field(params: PyTree, cfg: ModelConfig, x: Array, u: Array,
                  hard_gate: bool | None = None) -> Array:
     """dx/dt of the latent dynamics (eq. 11 for kind "residual", eq. 17's f for "blackbox").
@@ -185,31 +280,11 @@ def vector_field(params: PyTree, cfg: ModelConfig, x: Array, u: Array,
     Returns:
       [..., 2d] time derivative.
     """
-    d = cfg.latent_dim
-    lead = jnp.broadcast_shapes(x.shape[:-1], u.shape[:-1])
-    x = jnp.broadcast_to(x, lead + x.shape[-1:])
-    u = jnp.broadcast_to(u, lead + u.shape[-1:]).astype(x.dtype)
-    w, L = cfg.mlp_width, cfg.mlp_depth
-    if cfg.kind == "blackbox":
-        return apply_mlp(params["f"], jnp.concatenate([x, u], axis=-1), blackbox_width(cfg), L,
-                         2 * d)
-    hard = cfg.hard_gate if hard_gate is None else hard_gate
-    x_m, x_e = x[..., :d], x[..., d:]
-    logit = contact_logits(params, cfg, x)[..., None]
-    if hard:
-        c = (logit > 0.0).astype(x.dtype)  # 1{sigmoid(logit) > 0.5}
-    else:
-        c = jax.nn.sigmoid(logit)
-        if cfg.gate_grad == "stop":
-            c = jax.lax.stop_gradient(c)
-    xu = jnp.concatenate([x, u], axis=-1)
-    dx_m = (apply_mlp(params["f_m"], jnp.concatenate([x_m, u], axis=-1), w, L, d)
-            + c * apply_mlp(params["r_m"], xu, w, L, d))
-    dx_e = apply_mlp(params["f_e"], x_e, w, L, d) + c * apply_mlp(params["r_e"], xu, w, L, d)
-    return jnp.concatenate([dx_m, dx_e], axis=-1)
+    return packed_field(pack(params, cfg), cfg, x, u, hard_gate)
 
 
 __all__ = [
     "apply_mlp", "blackbox_width", "classifier_param_count", "contact_logits", "init_dynamics",
-    "init_mlp", "mlp_param_count", "param_counts", "residual_param_count", "vector_field",
+    "init_mlp", "mlp_param_count", "pack", "packed_field", "param_counts",
+    "residual_param_count", "vector_field",
 ]

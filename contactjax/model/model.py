@@ -153,9 +153,11 @@ def rollout(params: PyTree, spec: ModelSpec, x0: Array, u: Array, ts: Array,
       RolloutResult (never raises on numerical failure: read .status).
     """
     def func(x, t, u_j, p):
-        return dynamics.vector_field(p, spec.model, x, u_j, hard_gate)
+        return dynamics.packed_field(p, spec.model, x, u_j, hard_gate)
 
-    sol = ode.solve_controls(func, x0, ts, jnp.swapaxes(u, 0, 1), params["dynamics"],
+    # packed once per solve, outside the solver's loop (and its adjoint's)
+    packed = dynamics.pack(params["dynamics"], spec.model)
+    sol = ode.solve_controls(func, x0, ts, jnp.swapaxes(u, 0, 1), packed,
                              **ode.config_kwargs(spec.ode))
     return RolloutResult(x=jnp.swapaxes(sol.ys, 0, 1), status=sol.status,
                          num_steps=sol.stats.num_steps)

@@ -44,9 +44,8 @@ def _with_gate_bias(params, bias):
     return p
 
 
-def _np_residual(params, x, u, c):
-    d = CFG.latent_dim
-    xm, xe = x[:, :d], x[:, d:]
+def _np_residual(params, x, u, c, d=CFG.latent_dim):
+    xm, xe = x[..., :d], x[..., d:]
     xu = np.concatenate([x, u], -1)
     dxm = _np_mlp(params["f_m"], np.concatenate([xm, u], -1)) + c * _np_mlp(params["r_m"], xu)
     dxe = _np_mlp(params["f_e"], xe) + c * _np_mlp(params["r_e"], xu)
@@ -145,3 +144,45 @@ def test_gate_grad_stop_blocks_classifier_gradient(setup):
     assert norm(g_stop["classifier"]) == 0.0
     np.testing.assert_allclose(g_stop["r_m"]["dense0"]["w"], g_full["r_m"]["dense0"]["w"],
                                rtol=1e-5, atol=1e-7)
+
+
+def _unpacked_field(p, cfg, x, u):
+    """eq. 11 MLP by MLP (no stacking): the layout `pack` replaces."""
+    d, w, L = cfg.latent_dim, cfg.mlp_width, cfg.mlp_depth
+    u = jnp.broadcast_to(u, x.shape[:-1] + u.shape[-1:])
+    xm, xe = x[..., :d], x[..., d:]
+    xu = jnp.concatenate([x, u], -1)
+    c = jax.nn.sigmoid(dynamics.contact_logits(p, cfg, x))[..., None]
+    f = lambda n, z: dynamics.apply_mlp(p[n], z, w, L, d)
+    return jnp.concatenate([f("f_m", jnp.concatenate([xm, u], -1)) + c * f("r_m", xu),
+                            f("f_e", xe) + c * f("r_e", xu)], -1)
+
+
+@pytest.mark.parametrize("depth,cls_width", [(2, 16), (1, 16), (3, 16), (2, 8)])
+def test_packed_field_is_the_mlp_by_mlp_field(depth, cls_width):
+    # classifier_width == mlp_width stacks the classifier too; 8 keeps it separate
+    cfg = dataclasses.replace(CFG, mlp_depth=depth, classifier_width=cls_width, latent_dim=3)
+    with enable_x64():
+        params = jax.tree_util.tree_map(lambda a: jnp.asarray(a, jnp.float64),
+                                        dynamics.init_dynamics(jax.random.PRNGKey(3), cfg))
+        # larger output weights than the init's 0.1 scale, so every term matters
+        params = jax.tree_util.tree_map(lambda a: 10.0 * a if a.ndim == 2 and a.shape[1] == 3
+                                        else a, params)
+        rng = np.random.default_rng(4)
+        x = jnp.asarray(rng.normal(size=(2, 5, 6)))
+        u = jnp.asarray(rng.uniform(-1, 1, (5, cfg.control_dim)))  # broadcast over the batch
+        got = dynamics.vector_field(params, cfg, x, u)
+        c = 1 / (1 + np.exp(-_np_mlp(params["classifier"], np.asarray(x))))
+        want = _np_residual(params, np.asarray(x), np.broadcast_to(np.asarray(u), (2, 5, 5)), c,
+                            d=3)
+        np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-12)
+        packed = dynamics.pack(params, cfg)
+        assert ("classifier" in packed) == (cls_width != cfg.mlp_width)
+        assert packed["w0"].shape[:2] == (6 + cfg.control_dim, 4 + (cls_width == 16))
+        # gradients through the packing reach every per-MLP parameter exactly
+        wts = jnp.asarray(rng.normal(size=got.shape))
+        g = jax.grad(lambda p: jnp.sum(wts * dynamics.vector_field(p, cfg, x, u)))(params)
+        g_ref = jax.grad(lambda p: jnp.sum(wts * _unpacked_field(p, cfg, x, u)))(params)
+        jax.tree_util.tree_map(lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-10,
+                                                                       atol=1e-12), g, g_ref)
+        assert all(float(jnp.max(jnp.abs(a))) > 0 for a in jax.tree_util.tree_leaves(g))
