@@ -154,6 +154,10 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     p.add_argument("--repeats", type=int, default=None)
     p.add_argument("--batch-size", type=int, default=None, help="override DataConfig.batch_size")
     p.add_argument("--H", type=int, default=None, help="override DataConfig.H")
+    p.add_argument("--stride", type=int, default=None, help="override DataConfig.stride")
+    p.add_argument("--experiment", action="store_true",
+                   help="start from experiments/residual_vs_blackbox.py's gpu config instead of "
+                        "the size's preset (the shapes that experiment trains)")
     p.add_argument("--hw", type=int, default=None, help="override the image size (square)")
     p.add_argument("--recon-every", type=int, default=None,
                    help="override ModelConfig.recon_every (decode every e-th window time)")
@@ -174,9 +178,15 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
 
     size = C.resolve_size(args.size)
     dflt = DEFAULTS[size]
-    cfg = preset(dflt["preset"])
-    data_changes = {k: v for k, v in (("batch_size", args.batch_size), ("H", args.H))
-                    if v is not None}
+    if args.experiment:
+        sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "experiments"))
+        from residual_vs_blackbox import experiment_config
+
+        cfg = experiment_config("gpu")
+    else:
+        cfg = preset(dflt["preset"])
+    data_changes = {k: v for k, v in (("batch_size", args.batch_size), ("H", args.H),
+                                      ("stride", args.stride)) if v is not None}
     if data_changes:
         data = dataclasses.replace(cfg.data, **data_changes)
         need = (data.K - 1 + data.H) * data.stride + 1
@@ -199,7 +209,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
             rows.append(measure(cfg, "residual", spc, repeats, runs=sweep_runs, fuse=fuse,
                                 sweep_vmap=sv))
             print(C.table(rows[-1:], COLUMNS), flush=True)
-    return C.report(f"train: fused train calls ({dflt['preset']} preset shapes)", rows,
+    shapes = "experiment gpu config" if args.experiment else f"{dflt['preset']} preset"
+    return C.report(f"train: fused train calls ({shapes} shapes)", rows,
                     args.out, columns=COLUMNS + ["peak_mem_gb"], notes=[
                         "synthetic pool with the preset's shapes; step_ms = median call / "
                         "steps_per_call; train_min = trace + compile + steps x step time",
