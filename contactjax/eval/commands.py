@@ -87,6 +87,9 @@ def add_evaluate_arguments(parser: argparse.ArgumentParser) -> argparse.Argument
                         help="skip the hard-gated rollout of residual models")
     parser.add_argument("--no-video", action="store_true", help="write no GIFs")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    parser.add_argument("--fresh", action="store_true",
+                        help="evaluate every run again (default: reuse OUT/per_run/ results of "
+                             "the same run, step and settings, e.g. after an interruption)")
     return parser
 
 
@@ -117,7 +120,8 @@ def evaluate_command(args: argparse.Namespace) -> int:
     ecfg = eval_config_from_args(args)
     dirs = expand_run_dirs(args.run_dirs)
     out = args.out if args.out is not None else Path(args.run_dirs[0]) / "evaluation"
-    paths = evaluate_runs(dirs, ecfg, out, progress=not args.no_progress)
+    paths = evaluate_runs(dirs, ecfg, out, progress=not args.no_progress,
+                          resume=not args.fresh)
     import json
 
     targets = json.loads(Path(paths["json"]).read_text())["targets"]

@@ -24,7 +24,9 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import json
 import math
+import os
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -677,9 +679,67 @@ def _video_payload(run: LoadedRun, spec: Any, b: dict[str, Array], x_hat: Array
 # ---------------------------------------------------------------------------- many runs
 
 
+_RESULT_VERSION = 1
+
+
+def _result_paths(out: Path, run: LoadedRun) -> tuple[Path, Path]:
+    stem = run.name.replace("/", "__")
+    return out / "per_run" / f"{stem}.json", out / "per_run" / f"{stem}.video.npz"
+
+
+def _result_key(run: LoadedRun, ecfg: EvalConfig) -> dict[str, Any]:
+    """What a stored per-run result must match to be reused."""
+    return json.loads(json.dumps({"version": _RESULT_VERSION, "path": str(run.path.resolve()),
+                                  "step": run.step, "eval": dataclasses.asdict(ecfg)},
+                                 default=str))
+
+
+def _save_run_result(out: Path, run: LoadedRun, ecfg: EvalConfig, res: dict[str, Any]) -> None:
+    """Writes one run's result (atomically) so an interrupted evaluation loses nothing."""
+    js, npz = _result_paths(out, run)
+    js.parent.mkdir(parents=True, exist_ok=True)
+    video = res.get("_video")
+    if video is not None:
+        tmp = npz.with_suffix(".tmp.npz")
+        flat = {"rgb": video["rgb"], **{f"{g}.{k}": v for g in ("gt", "pred")
+                                        for k, v in video[g].items()}}
+        np.savez(tmp, **flat)
+        os.replace(tmp, npz)
+    body = {k: v for k, v in res.items() if k != "_video"}
+    tmp = js.with_suffix(".tmp")
+    tmp.write_text(json.dumps({"key": _result_key(run, ecfg), "result": body}))
+    os.replace(tmp, js)
+
+
+def _load_run_result(out: Path, run: LoadedRun, ecfg: EvalConfig) -> dict[str, Any] | None:
+    """A stored result of this run at this step under this EvalConfig, or None."""
+    js, npz = _result_paths(out, run)
+    try:
+        stored = json.loads(js.read_text())
+    except (FileNotFoundError, json.JSONDecodeError):
+        return None
+    if stored.get("key") != _result_key(run, ecfg):
+        return None
+    res = stored["result"]
+    if ecfg.video and npz.exists():
+        with np.load(npz) as z:
+            video: dict[str, Any] = {"rgb": z["rgb"], "gt": {}, "pred": {}}
+            for name in z.files:
+                if "." in name:
+                    group, key = name.split(".", 1)
+                    video[group][key] = z[name]
+        res["_video"] = video
+    return res
+
+
 def evaluate_runs(run_dirs: Sequence[str | Path], ecfg: EvalConfig, out_dir: str | Path, *,
-                  progress: bool = True, meta: dict[str, Any] | None = None) -> dict[str, Any]:
+                  progress: bool = True, meta: dict[str, Any] | None = None,
+                  resume: bool = True) -> dict[str, Any]:
     """Evaluates runs and writes report.md, results.json, plots/ and videos/ into out_dir.
+
+    Each run's result is stored in out_dir/per_run/ as soon as it is computed; with `resume`,
+    a run whose stored result matches its directory, step and `ecfg` is not evaluated again, so
+    an interrupted evaluation continues where it stopped.
 
     Args:
       run_dirs: run directories, or sweep directories whose run_*/ children are runs.
@@ -687,6 +747,7 @@ def evaluate_runs(run_dirs: Sequence[str | Path], ecfg: EvalConfig, out_dir: str
       out_dir: the report directory.
       progress: show a tqdm progress bar (one tick per evaluated batch).
       meta: extra facts for the report header.
+      resume: reuse stored per-run results (False: evaluate every run again).
 
     Returns:
       the `report.write_report` paths plus "runs": the per-run results.
@@ -706,13 +767,19 @@ def evaluate_runs(run_dirs: Sequence[str | Path], ecfg: EvalConfig, out_dir: str
                                             ecfg.batch_size)
     bar = tqdm(total=total, desc="evaluate", unit="batch", disable=not progress)
     cache = DataCache(progress=lambda msg: bar.set_postfix_str(msg, refresh=True))
+    out = Path(out_dir)
     results = []
     for r in runs:
         bar.set_postfix_str(f"{r.name} ({r.kind})", refresh=True)
-        results.append(evaluate_run(r, ecfg, fit_windows(r, ecfg, cache),
-                                    split_windows(r, ecfg, cache), tick=bar.update))
+        res = _load_run_result(out, r, ecfg) if resume else None
+        if res is None:
+            res = evaluate_run(r, ecfg, fit_windows(r, ecfg, cache),
+                               split_windows(r, ecfg, cache), tick=bar.update)
+            _save_run_result(out, r, ecfg, res)
+        else:
+            bar.update(total // len(runs))
+        results.append(res)
     bar.close()
-    out = Path(out_dir)
     videos = []
     seen = set()
     for res in results:

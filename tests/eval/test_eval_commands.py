@@ -29,6 +29,7 @@ def test_defaults_and_options():
     e = eval_config_from_args(_parse(["r", "--no-ood", "--baselines", "none",
                                       "--edmd-dictionary", "rbf"]))
     assert e.ood is None and e.baselines == () and e.edmd_dictionary == "rbf"
+    assert not _parse(["r"]).fresh and _parse(["r", "--fresh"]).fresh
 
 
 def test_errors():

@@ -207,6 +207,30 @@ def test_report_builds_from_tiny_runs(results, tmp_path):
                                                 "ood_latent_err.png"]
 
 
+def test_evaluate_runs_stores_each_run_and_resumes(runs, tmp_path, monkeypatch):
+    root, _ = runs
+    fit = _windows(6, 0)
+    splits = {"in_distribution": _windows(5, 1), "ood": _windows(5, 2)}
+    monkeypatch.setattr(ev, "fit_windows", lambda run, ecfg, cache: fit)
+    monkeypatch.setattr(ev, "split_windows", lambda run, ecfg, cache: splits)
+    calls = []
+    real = ev.evaluate_run
+    monkeypatch.setattr(ev, "evaluate_run", lambda *a, **k: calls.append(1) or real(*a, **k))
+    first = ev.evaluate_runs([root], ECFG, tmp_path, progress=False)
+    assert len(calls) == 2 and len(list((tmp_path / "per_run").glob("*.json"))) == 2
+    report = first["json"].read_text()
+    # a second call (e.g. after an interrupted evaluation) reuses both stored results, video too
+    second = ev.evaluate_runs([root], ECFG, tmp_path, progress=False)
+    assert len(calls) == 2 and second["json"].read_text() == report
+    assert (tmp_path / "videos" / "rollout_residual.gif").exists()
+    # another EvalConfig, or resume=False, evaluates again
+    ev.evaluate_runs([root], dataclasses.replace(ECFG, hard_gate=False), tmp_path,
+                     progress=False)
+    assert len(calls) == 4
+    ev.evaluate_runs([root], ECFG, tmp_path, progress=False, resume=False)
+    assert len(calls) == 6
+
+
 def test_pose_targets_from_record_read_the_scene_joints():
     from contactjax.config import SimConfig
     from contactjax.sim.scene import build_scene
