@@ -190,8 +190,9 @@ def check_targets(agg: Mapping[str, Any], *, split: str = "in_distribution",
     Targets: contact F1 >= 0.95 (classifier on encoded latents); the model's latent rollout error
     at the longest horizon <= 0.7 x the black box's, mean over seeds with non-overlapping 95 %
     intervals (checked on the raw eq. 19 error and, as a scale-free check, on the error divided
-    by each model's latent variance); decoded object-mask IoU >= 0.7 at `t_mask_s`; probe object
-    position error <= 1 cm at `t_probe_s`.
+    by each model's latent variance; and the scale-free error at times in contact and at times
+    in free motion separately, to say where a difference comes from); decoded object-mask IoU
+    >= 0.7 at `t_mask_s`; probe object position error <= 1 cm at `t_probe_s`.
 
     Returns:
       rows {"target", "measured", "status": "pass" | "fail" | "n/a", "note"}.
@@ -224,11 +225,14 @@ def check_targets(agg: Mapping[str, Any], *, split: str = "in_distribution",
     threshold_row(f"{model}: contact F1 >= 0.95", f1, lambda v: v >= 0.95)
 
     last = len(hs) - 1
-    for metric, label in (("latent_err", "raw"), ("latent_err_rel", "scale-normalised")):
+    # the last two rows answer "where": the same comparison at times in contact / in free motion
+    for metric, label in (("latent_err", "raw"), ("latent_err_rel", "scale-normalised"),
+                          ("latent_err_rel_contact", "scale-normalised, times in contact"),
+                          ("latent_err_rel_free", "scale-normalised, times in free motion")):
         a, b = per_h(mod, metric, last), per_h(base, metric, last)
         name = (f"{model} latent rollout error ({label}) at {hs[last]:.3g} s <= 0.7 x "
                 f"{baseline}'s, non-overlapping 95% CIs")
-        if a is None or b is None:
+        if a is None or b is None or a[0] is None or b[0] is None:
             rows.append({"target": name, "measured": "not measured", "status": "n/a",
                          "note": ""})
             continue

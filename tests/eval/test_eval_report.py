@@ -13,11 +13,14 @@ from contactjax.eval import report as R
 HS = [0.0, 0.5, 1.0, 1.5, 2.0]
 
 
-def _run(kind, seed, scale, iou=0.8, f1=0.97, pos=0.5):
+def _run(kind, seed, scale, iou=0.8, f1=0.97, pos=0.5, free_scale=None):
     rng = np.random.default_rng(seed)
     h = np.asarray(HS)
+    free = scale if free_scale is None else free_scale
     ph = {"latent_err": (scale * h * (1 + 0.05 * rng.standard_normal())).tolist(),
           "latent_err_rel": (0.1 * scale * h).tolist(),
+          "latent_err_rel_contact": (0.1 * scale * h * (1 + 0.01 * seed)).tolist(),
+          "latent_err_rel_free": (0.1 * free * h * (1 + 0.01 * seed)).tolist(),
           "iou_e": np.full(len(HS), iou + 0.01 * seed).tolist(),
           "object_pos_cm": np.full(len(HS), pos).tolist(),
           "epe_e": (h + 0.1).tolist()}
@@ -49,13 +52,18 @@ def test_aggregate_matches_scipy_t_interval():
 
 def test_targets_pass_and_fail():
     statuses = [r["status"] for r in R.check_targets(R.aggregate(_runs()))]
-    assert statuses == ["pass", "pass", "pass", "pass", "pass"]
+    assert statuses == ["pass"] * 7
     bad = R.check_targets(R.aggregate(_runs(res_scale=1.0, bb_scale=1.1)))
-    assert [r["status"] for r in bad][1:3] == ["fail", "fail"]  # ratio ~0.9
+    assert [r["status"] for r in bad][1:5] == ["fail"] * 4  # ratio ~0.9
     low = [_run("residual", s, 1.0, iou=0.5, f1=0.9, pos=2.0) for s in range(3)]
     rows = R.check_targets(R.aggregate(low + [_run("blackbox", 9, 3.0)]))
-    assert [r["status"] for r in rows] == ["fail", "n/a", "n/a", "fail", "fail"]
+    assert [r["status"] for r in rows] == ["fail"] + ["n/a"] * 4 + ["fail", "fail"]
     assert "1 seed" in rows[1]["note"]
+    # better than the black box in contact only: the contact row passes, the free-motion row not
+    where = R.check_targets(R.aggregate([_run("residual", s, 1.0, free_scale=3.0)
+                                         for s in range(3)] + _runs()[3:]))
+    assert "in contact" in where[3]["target"] and "free motion" in where[4]["target"]
+    assert (where[3]["status"], where[4]["status"]) == ("pass", "fail")
 
 
 def test_single_seed_has_no_interval():
