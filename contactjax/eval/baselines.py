@@ -462,7 +462,7 @@ def select_sindyc(x: Any, u: Any, *, stride: int = 1, dt: float = 1.0,
         for thr in thresholds:
             mdl = fit_sindyc(x[fit], u[fit], stride=stride, dt=dt, degree=deg, threshold=thr,
                              **options)
-            xh = np.asarray(_jit_rollout(mdl, x0, uv), np.float64)
+            xh = np.asarray(jit_rollout_baseline(mdl, x0, uv), np.float64)
             ok = np.all(np.isfinite(xh), axis=(1, 2))
             err = float(np.mean(np.sum((xh - x[val]) ** 2, axis=-1))) if ok.all() else None
             tried.append((deg, thr, err, float(ok.mean())))
@@ -561,10 +561,12 @@ def rollout_baseline(model: LatentBaseline, x0: Array, u: Array) -> Array:
     return jnp.concatenate([x0[:, None], jnp.swapaxes(xs, 0, 1)[:, :h]], axis=1)
 
 
-_jit_rollout = jax.jit(rollout_baseline)
+# one jitted wrapper (one compile cache) for the evaluation and `select_sindyc`
+jit_rollout_baseline = jax.jit(rollout_baseline)
 
 __all__ = [
     "KINDS", "LatentBaseline", "SINDY_THRESHOLDS", "control_blocks", "fit_baseline",
-    "fit_dmdc", "fit_edmdc", "fit_sindyc", "fit_sindyc_from_derivatives", "monomial_index",
+    "fit_dmdc", "fit_edmdc", "fit_sindyc", "fit_sindyc_from_derivatives", "jit_rollout_baseline",
+    "monomial_index",
     "poly_features", "rollout_baseline", "select_sindyc", "sindy_rhs", "stlsq",
 ]

@@ -24,9 +24,9 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import io
 import json
 import math
-import os
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -355,7 +355,6 @@ def model_rollout(params: PyTree, spec: Any, x0: Array, u: Array, dt: Array, str
     return res.x[:, ::stride], res.status
 
 
-_rollout_baseline = jax.jit(bl.rollout_baseline)
 
 
 def _weighted_confusion(prob: Array, label: Array, w: Array) -> dict[str, Array]:
@@ -631,7 +630,7 @@ def evaluate_run(run: LoadedRun, ecfg: EvalConfig, fit_ws: WindowSet,
                 if bi == 0 and split == "in_distribution" and not hard and ecfg.video:
                     result["_video"] = _video_payload(run, spec, b, x_hat)
             for kind, model in fitted.items():
-                x_hat = _rollout_baseline(model, x_true[:, 0], b["u"])
+                x_hat = bl.jit_rollout_baseline(model, x_true[:, 0], b["u"])
                 name = f"{BASELINE_LABELS[kind]} @ {run.kind}"
                 accs[name] = _add(accs.get(name), rollout_sums(run.params, spec, b, t, x_true,
                                                                x_hat, probe, valid, n_sym))
@@ -696,19 +695,18 @@ def _result_key(run: LoadedRun, ecfg: EvalConfig) -> dict[str, Any]:
 
 def _save_run_result(out: Path, run: LoadedRun, ecfg: EvalConfig, res: dict[str, Any]) -> None:
     """Writes one run's result (atomically) so an interrupted evaluation loses nothing."""
+    from contactjax.data.shards import atomic_write_bytes
+
     js, npz = _result_paths(out, run)
     js.parent.mkdir(parents=True, exist_ok=True)
     video = res.get("_video")
     if video is not None:
-        tmp = npz.with_suffix(".tmp.npz")
-        flat = {"rgb": video["rgb"], **{f"{g}.{k}": v for g in ("gt", "pred")
-                                        for k, v in video[g].items()}}
-        np.savez(tmp, **flat)
-        os.replace(tmp, npz)
+        buf = io.BytesIO()
+        np.savez(buf, rgb=video["rgb"], **{f"{g}.{k}": v for g in ("gt", "pred")
+                                           for k, v in video[g].items()})
+        atomic_write_bytes(npz, buf.getvalue())
     body = {k: v for k, v in res.items() if k != "_video"}
-    tmp = js.with_suffix(".tmp")
-    tmp.write_text(json.dumps({"key": _result_key(run, ecfg), "result": body}))
-    os.replace(tmp, js)
+    atomic_write_bytes(js, json.dumps({"key": _result_key(run, ecfg), "result": body}).encode())
 
 
 def _load_run_result(out: Path, run: LoadedRun, ecfg: EvalConfig) -> dict[str, Any] | None:

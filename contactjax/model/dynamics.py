@@ -234,12 +234,10 @@ def pack(params: PyTree, cfg: ModelConfig) -> PyTree:
 
 def _apply_packed(packed: PyTree, xu: Array) -> Array:
     """The stacked tanh MLP: [..., 2d + nu] -> [K, ..., d]."""
-    h = jnp.einsum("...i,ikn->k...n", xu, packed["w0"])
-    h = h + packed["b0"].reshape(packed["b0"].shape[:1] + (1,) * (h.ndim - 2) + (-1,))
+    lead = tuple(range(1, xu.ndim))  # the batch axes between K and the features
+    h = jnp.einsum("...i,ikn->k...n", xu, packed["w0"]) + jnp.expand_dims(packed["b0"], lead)
     for w, b in zip(packed["w"], packed["b"], strict=True):
-        h = jnp.tanh(h)
-        h = jnp.einsum("k...a,kab->k...b", h, w) + b.reshape(b.shape[:1] + (1,) * (h.ndim - 2)
-                                                            + (-1,))
+        h = jnp.einsum("k...a,kab->k...b", jnp.tanh(h), w) + jnp.expand_dims(b, lead)
     return h
 
 
