@@ -14,7 +14,7 @@ import json
 import math
 import types
 import typing
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal, TypeVar
@@ -517,6 +517,39 @@ def _decode(tp, v):
     return v
 
 
+def with_overrides(cfg: Config, assignments: Sequence[str]) -> Config:
+    """`cfg` with dotted-path fields set, e.g. `["model.rollout_target=stop",
+    "train.loss_weights.contact=5"]`.
+
+    Each value is read as JSON when it parses (numbers, lists, true/false), else as a string;
+    the result is rebuilt through `from_dict`, so every config check runs on it.
+
+    Raises:
+      ValueError: an assignment without "=", or a path that names no field.
+    """
+    data = to_dict(cfg)
+    for item in assignments:
+        path, sep, text = item.partition("=")
+        if not sep or not path:
+            raise ValueError(f"override {item!r}: expected PATH=VALUE, e.g. model.latent_dim=32")
+        keys = path.split(".")
+        node = data
+        for depth, key in enumerate(keys):
+            if not isinstance(node, dict) or key not in node:
+                where = ".".join(keys[:depth]) or "Config"
+                valid = sorted(node) if isinstance(node, dict) else []
+                raise ValueError(f"override {item!r}: {where} has no field {key!r}; "
+                                 f"valid fields are {valid}")
+            if depth < len(keys) - 1:
+                node = node[key]
+        try:
+            value = json.loads(text)
+        except json.JSONDecodeError:
+            value = text
+        node[keys[-1]] = value
+    return from_dict(Config, data)
+
+
 # ---------------------------------------------------------------------------- presets
 
 
@@ -557,5 +590,5 @@ def preset(name: str) -> Config:
 __all__ = [
     "CameraConfig", "Config", "ControlConfig", "DataConfig", "LossWeights", "ModelConfig",
     "ODEConfig", "ObjectConfig", "PRESETS", "RenderConfig", "SimConfig", "TrainConfig",
-    "from_dict", "preset", "to_dict",
+    "from_dict", "preset", "to_dict", "with_overrides",
 ]

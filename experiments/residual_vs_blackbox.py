@@ -46,6 +46,7 @@ from contactjax.config import (  # noqa: E402
     ODEConfig,
     RenderConfig,
     TrainConfig,
+    with_overrides,
 )
 
 SIZES = ("gpu", "smoke")
@@ -116,6 +117,9 @@ def main(argv: list[str] | None = None) -> int:
                    help="evaluation horizon in seconds (default: 2.0 gpu, 0.4 smoke)")
     p.add_argument("--skip-train", action="store_true",
                    help="evaluate existing OUT/runs/* only (e.g. after a crash in evaluation)")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="PATH=VALUE",
+                   help="override a config field of both models, e.g. model.rollout_target=stop "
+                        "or train.loss_weights.contact=5 (repeatable)")
     p.add_argument("--no-progress", action="store_true")
     args = p.parse_args(argv)
     if args.seeds < 1:
@@ -129,7 +133,10 @@ def main(argv: list[str] | None = None) -> int:
     from contactjax.train.trainer import make_pools, train_sweep
 
     horizon = args.horizon if args.horizon is not None else (2.0 if args.size == "gpu" else 0.4)
-    base = experiment_config(args.size, args.steps)
+    try:
+        base = with_overrides(experiment_config(args.size, args.steps), args.overrides)
+    except ValueError as e:
+        p.error(str(e))
     ecfg = eval_config(args.size, horizon)
     out = args.out
     out.mkdir(parents=True, exist_ok=True)
@@ -167,12 +174,14 @@ def main(argv: list[str] | None = None) -> int:
     t = time.perf_counter()
     meta = {"experiment": f"experiments/residual_vs_blackbox.py --size {args.size}",
             "seeds per model": args.seeds, "training steps": base.train.steps}
+    if args.overrides:
+        meta["config overrides"] = ", ".join(args.overrides)
     paths = evaluate_runs([out / "runs" / k for k in kinds], ecfg, out / "report",
                           progress=not args.no_progress, meta=meta)
     times["evaluate_s"] = time.perf_counter() - t
     times["total_s"] = time.perf_counter() - t_all
     record = {"device": device, "jax": jax.__version__, "size": args.size, "seeds": args.seeds,
-              "times": times, "config": json.loads(base.to_json()),
+              "overrides": args.overrides, "times": times, "config": json.loads(base.to_json()),
               "eval_config": dataclasses.asdict(ecfg)}
     (out / "experiment.json").write_text(json.dumps(record, indent=1, default=str))
     targets = json.loads(Path(paths["json"]).read_text())["targets"]

@@ -1,0 +1,31 @@
+"""Config overrides by dotted path."""
+
+import pytest
+
+from contactjax.config import preset, with_overrides
+
+
+def test_overrides_set_nested_fields_with_typed_values():
+    base = preset("quick")
+    cfg = with_overrides(base, ["model.rollout_target=stop", "train.loss_weights.contact=5",
+                                "model.enc_channels=[8,16]", "train.lr=3e-4"])
+    assert cfg.model.rollout_target == "stop"
+    assert cfg.train.loss_weights.contact == 5.0 and isinstance(cfg.train.loss_weights.contact,
+                                                                 float)
+    assert cfg.model.enc_channels == (8, 16)
+    assert cfg.train.lr == 3e-4
+    # everything not named is unchanged
+    assert cfg.data == base.data and cfg.train.loss_weights.mask_m == base.train.loss_weights.mask_m
+    assert with_overrides(base, []) == base
+
+
+@pytest.mark.parametrize("item, match", [
+    ("model.rollout_target", "PATH=VALUE"),
+    ("model.nope=1", "model has no field 'nope'"),
+    ("nope.x=1", "Config has no field 'nope'"),
+    ("model.latent_dim.x=1", "no field 'x'"),
+    ("model.rollout_target=sideways", "rollout_target"),
+])
+def test_overrides_reject_bad_paths_and_values(item, match):
+    with pytest.raises(ValueError, match=match):
+        with_overrides(preset("quick"), [item])
