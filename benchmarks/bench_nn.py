@@ -193,6 +193,8 @@ def measure(prepared: list[dict[str, Any]], size: dict) -> list[dict[str, Any]]:
                      "params": item["params"], "compile_s": item["compile_s"],
                      "gflop": item["gflop"], "hlo_mb": item["hlo_mb"],
                      "step_ms": 1e3 * med, "min_ms": 1e3 * min(item["mins"]), "n": item["n"],
+                     # each pass's median, in A B .. B A order: their spread is the noise floor
+                     "pass_medians_ms": [1e3 * m for m in item["medians"]],
                      "samples_per_s": item["batch"] / med,
                      "final_loss": float(item["carry"]["loss"])})
     return rows
