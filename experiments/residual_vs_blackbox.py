@@ -13,8 +13,9 @@ What it does, in one process:
      (the model kind changes the compiled program, so it cannot share the first sweep);
   3. evaluates all runs (`contactjax.eval.evaluate_runs`): latent rollout error (eq. 19),
      decoded mask / flow errors and contact scores vs horizon up to `--horizon` seconds from
-     x(t_0) only, hard gating, the linear pose probe in cm / degrees, DMDc / eDMDc / SINDYc
-     fitted in each run's latent space, in distribution and out of distribution;
+     x(t_0) only, hard gating, the linear pose probe in cm / degrees, persistence (hold) and
+     DMDc / eDMDc / SINDYc fitted in each run's latent space, in distribution and out of
+     distribution;
   4. writes OUT/report/{report.md, results.json, plots/, videos/}, OUT/experiment.json (the
      configs and wall-clock time of every stage) and prints the targets table.
 

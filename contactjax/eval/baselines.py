@@ -1,8 +1,9 @@
 """Classical system-identification baselines fitted in a trained model's latent space.
 
-All three are fitted to the encoder's latent trajectories x(t_0..t_H) of training windows and the
-recorded controls, then rolled out from x(t_0) alone under the recorded controls of held-out
-windows, exactly like the learned latent ODE, so that they are compared on the same metrics.
+The three models below are fitted to the encoder's latent trajectories x(t_0..t_H) of training
+windows and the recorded controls, then rolled out from x(t_0) alone under the recorded controls
+of held-out windows, exactly like the learned latent ODE, so that they are compared on the same
+metrics.
 
 - **DMDc** (Proctor, Brunton & Kutz 2016, "Dynamic mode decomposition with control"; Schmid 2010
   for DMD): the discrete-time affine map x_{k+1} = A x_k + B u_k (+ b), fitted by (optionally
@@ -21,6 +22,10 @@ windows, exactly like the learned latent ODE, so that they are compared on the s
   trajectory (second order at the interval midpoints), rolled out with classical RK4 (fixed step,
   the control held on each frame interval, as in the simulator). `time="discrete"` fits
   x_{k+1} - x_k instead.
+
+Also **hold** (persistence, x(t) = x(t_0)): nothing is fitted; it is the error of predicting no
+change, the floor any dynamics model must beat at short horizons (if a learned model does not,
+its latents change faster than it can follow, or it is not trained).
 
 Discrete-time models step once per window interval S * dt; their input u_k is the S controls held
 in that interval, concatenated ([S * 5]): for a linear system under a zero-order hold this is the
@@ -41,7 +46,7 @@ import numpy as np
 
 from contactjax._types import Array, NPArray
 
-KINDS = ("dmdc", "edmdc", "sindyc")
+KINDS = ("hold", "dmdc", "edmdc", "sindyc")
 
 
 @jax.tree_util.register_dataclass
@@ -50,10 +55,10 @@ class LatentBaseline:
     """A fitted baseline: arrays in `params` (pytree leaves), everything else static.
 
     Fields:
-      kind: "dmdc" | "edmdc" | "sindyc".
-      params: dict of float32 arrays. dmdc: A [D, D], B [D, M], b [D]. edmdc: A [L, L], B [L, M],
-        mu_x [D], sd_x [D] and centers [R, D] (rbf) ; the lifted state's first D coordinates are
-        the standardised state. sindyc: xi [F, D], mu [D + 5], sd [D + 5].
+      kind: "hold" | "dmdc" | "edmdc" | "sindyc".
+      params: dict of float32 arrays. hold: none. dmdc: A [D, D], B [D, M], b [D]. edmdc:
+        A [L, L], B [L, M], mu_x [D], sd_x [D] and centers [R, D] (rbf); the lifted state's first
+        D coordinates are the standardised state. sindyc: xi [F, D], mu [D + 5], sd [D + 5].
       dim: D, latent size. stride: S, frames per window interval. dt: seconds per frame.
       dictionary: "poly" | "rbf" (edmdc), degree: polynomial degree (edmdc poly, sindyc),
       rbf_width: Gaussian width in standardised units (edmdc rbf), time: "continuous" |
@@ -475,10 +480,16 @@ def select_sindyc(x: Any, u: Any, *, stride: int = 1, dt: float = 1.0,
     return model, info
 
 
+def fit_hold(x: Any, u: Any, *, stride: int = 1, dt: float = 1.0) -> LatentBaseline:
+    """The persistence model x(t) = x(t_0); x, u are checked like the fitted models' data."""
+    xs, _ = _check_traj(x, u, stride)
+    return LatentBaseline(params={}, kind="hold", dim=xs.shape[-1], stride=stride, dt=dt)
+
+
 def fit_baseline(kind: str, x: Any, u: Any, *, stride: int, dt: float,
                  **options: Any) -> LatentBaseline:
-    """Fits the baseline named `kind` ("dmdc", "edmdc" or "sindyc"); options go to its fitter."""
-    fitters = {"dmdc": fit_dmdc, "edmdc": fit_edmdc, "sindyc": fit_sindyc}
+    """Fits the baseline named `kind` (one of KINDS); options go to its fitter."""
+    fitters = {"hold": fit_hold, "dmdc": fit_dmdc, "edmdc": fit_edmdc, "sindyc": fit_sindyc}
     if kind not in fitters:
         raise ValueError(f"kind: expected one of {KINDS}, got {kind!r}")
     return fitters[kind](x, u, stride=stride, dt=dt, **options)
@@ -514,7 +525,9 @@ def rollout_baseline(model: LatentBaseline, x0: Array, u: Array) -> Array:
     s = model.stride
     h = u.shape[1] // s
     p = model.params
-    if model.kind == "dmdc":
+    if model.kind == "hold":
+        xs = jnp.broadcast_to(x0, (h,) + x0.shape)
+    elif model.kind == "dmdc":
         ub = control_blocks(u, s)
 
         def step(xk, uk):
@@ -566,7 +579,7 @@ jit_rollout_baseline = jax.jit(rollout_baseline)
 
 __all__ = [
     "KINDS", "LatentBaseline", "SINDY_THRESHOLDS", "control_blocks", "fit_baseline",
-    "fit_dmdc", "fit_edmdc", "fit_sindyc", "fit_sindyc_from_derivatives", "jit_rollout_baseline",
-    "monomial_index",
+    "fit_dmdc", "fit_edmdc", "fit_hold", "fit_sindyc", "fit_sindyc_from_derivatives",
+    "jit_rollout_baseline", "monomial_index",
     "poly_features", "rollout_baseline", "select_sindyc", "sindy_rhs", "stlsq",
 ]

@@ -1,7 +1,8 @@
 """`contactjax evaluate RUN_DIR...`: argument parsing and the command (wired in by cli.py).
 
     contactjax evaluate RUN_DIR [RUN_DIR ...] [--out DIR] [--horizon S] [--n-traj N]
-        [--starts-per-traj N] [--batch-size B] [--fit-traj N] [--baselines dmdc,edmdc,sindyc|none]
+        [--starts-per-traj N] [--batch-size B] [--fit-traj N]
+        [--baselines hold,dmdc,edmdc,sindyc|none]
         [--edmd-dictionary poly|rbf] [--no-ood] [--ood-size LO,HI] [--ood-mass LO,HI]
         [--ood-friction LO,HI] [--no-hard-gate] [--no-video] [--no-progress]
 

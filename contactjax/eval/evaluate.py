@@ -5,8 +5,8 @@ For every run directory (config.json + checkpoint.ckpt, written by `contactjax t
 1. **Fit data** (training distribution): the first `EvalConfig.fit_traj` trajectories of the
    run's own training pool (same keys as the trainer's on-device pool: chunk c of
    `fold_in(key(DataConfig.seed), 0)`), cut into training-length windows and encoded. On these
-   latents the linear pose probe (`probes`) and the classical baselines (`baselines`: DMDc,
-   eDMDc, SINDYc) are fitted, in this run's latent space.
+   latents the linear pose probe (`probes`) and the classical baselines (`baselines`: hold,
+   DMDc, eDMDc, SINDYc) are fitted, in this run's latent space.
 2. **Held-out splits**, simulated from keys the trainer never uses (`fold_in(key, 2)` in
    distribution, `fold_in(key, 3)` out of distribution): `n_traj` trajectories long enough for
    windows of `horizon_s` seconds; the OOD split changes the objects' size, mass and friction
@@ -42,7 +42,7 @@ from contactjax.eval import baselines as bl
 from contactjax.eval import metrics as mt
 from contactjax.eval import probes as pr
 
-BASELINE_LABELS = {"dmdc": "DMDc", "edmdc": "eDMDc", "sindyc": "SINDYc"}
+BASELINE_LABELS = {"hold": "hold", "dmdc": "DMDc", "edmdc": "eDMDc", "sindyc": "SINDYc"}
 SPLIT_KEYS = {"in_distribution": 2, "ood": 3}  # fold_in indices; the trainer uses 0 and 1
 
 
@@ -82,9 +82,10 @@ class EvalConfig:
       phases of a trajectory as training windows). batch_size: windows per jitted evaluation call.
     fit_traj: training-distribution trajectories for the probe and the baselines (rounded up to
       whole sim chunks of DataConfig.shard_traj); fit_starts: windows per fit trajectory.
-    baselines: which of "dmdc", "edmdc", "sindyc" to fit; edmd_dictionary: "poly" (degree-2
-      monomials) or "rbf" (64 Gaussians at k-means centres); hard_gate: also roll the residual
-      model out with 1{c > 0.5}. ood: the OOD split's ranges (None: no OOD split).
+    baselines: which of "hold" (persistence: x(t) = x(t_0)), "dmdc", "edmdc", "sindyc" to fit;
+      edmd_dictionary: "poly" (degree-2 monomials) or "rbf" (64 Gaussians at k-means
+      centres); hard_gate: also roll the residual model out with 1{c > 0.5}. ood: the OOD
+      split's ranges (None: no OOD split).
     max_steps_per_interval: the ODE step budget of a rollout is at least this many steps per
       frame interval (the trained config's budget is sized for its training horizon).
     video: write one GIF per model kind of the first in-distribution window.
@@ -98,7 +99,7 @@ class EvalConfig:
     batch_size: int = 16
     fit_traj: int = 32
     fit_starts: int = 4
-    baselines: tuple[str, ...] = ("dmdc", "edmdc", "sindyc")
+    baselines: tuple[str, ...] = ("hold", "dmdc", "edmdc", "sindyc")
     edmd_dictionary: str = "poly"
     hard_gate: bool = True
     ood: OODConfig | None = OODConfig()

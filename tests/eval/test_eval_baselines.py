@@ -1,4 +1,4 @@
-"""DMDc, eDMDc and SINDYc recover known systems."""
+"""DMDc, eDMDc and SINDYc recover known systems; hold predicts no change."""
 
 import dataclasses
 
@@ -157,6 +157,20 @@ def test_select_sindyc_never_picks_a_diverging_fit(monkeypatch):
     bad = info["tried"][0]
     assert bad[1] == 0.02 and bad[2] is None and bad[3] < 1.0
     assert info["threshold"] == 0.2 and info["val_error"] is not None
+
+
+def test_hold_predicts_x0_at_every_time_and_its_error_is_the_displacement():
+    _, _, u, x = _linear_data(stride=2)
+    model = BL.fit_baseline("hold", x, u, stride=2, dt=0.5)
+    assert model.kind == "hold" and model.dim == x.shape[-1]
+    xh = np.asarray(rollout(model, jnp.asarray(x[:, 0], jnp.float32), jnp.asarray(u)))
+    assert xh.shape == x.shape
+    np.testing.assert_array_equal(xh, np.broadcast_to(x[:, :1], x.shape).astype(np.float32))
+    # its squared error at t_k is |x(t_k) - x(t_0)|^2, the trajectory's own displacement
+    err = np.sum((xh - x) ** 2, axis=-1)
+    np.testing.assert_allclose(err, np.sum((x - x[:, :1]) ** 2, axis=-1), rtol=1e-5, atol=1e-6)
+    with pytest.raises(ValueError, match="u: expected"):
+        BL.fit_hold(x, u[:, :1], stride=2)
 
 
 def test_errors():

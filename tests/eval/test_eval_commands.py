@@ -18,7 +18,8 @@ def _parse(argv):
 
 def test_defaults_and_options():
     e = eval_config_from_args(_parse(["runs/a"]))
-    assert e.horizon_s == 2.0 and e.baselines == ("dmdc", "edmdc", "sindyc") and e.ood is not None
+    assert e.horizon_s == 2.0 and e.ood is not None
+    assert e.baselines == ("hold", "dmdc", "edmdc", "sindyc")
     args = _parse(["runs/a", "runs/b", "--horizon", "1.5", "--n-traj", "8", "--baselines",
                    "dmdc", "--ood-friction", "0.1,0.2", "--no-hard-gate", "--no-video"])
     e = eval_config_from_args(args)

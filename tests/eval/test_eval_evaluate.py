@@ -77,7 +77,7 @@ def runs(tmp_path_factory):
 
 
 ECFG = ev.EvalConfig(horizon_s=H * 0.025, n_traj=5, batch_size=3, fit_traj=4, fit_starts=1,
-                     baselines=("dmdc", "sindyc"))
+                     baselines=("hold", "dmdc", "sindyc"))
 
 
 @pytest.fixture(scope="module")
@@ -119,6 +119,10 @@ def test_metrics_against_an_independent_recomputation(results):
     err = np.sum((np.asarray(x_hat) - x) ** 2, axis=-1).mean(axis=0)
     np.testing.assert_allclose(ph["latent_err"], err, rtol=1e-4, atol=1e-9)
     assert ph["latent_err"][0] == 0.0
+    # persistence: its error is the encoded trajectory's own displacement from x(t_0)
+    hold = res["splits"]["in_distribution"]["hold @ residual"]["per_horizon"]["latent_err"]
+    np.testing.assert_allclose(hold, np.sum((x - x[:, :1]) ** 2, axis=-1).mean(axis=0),
+                               rtol=1e-4, atol=1e-9)
     # the same error split by the ground-truth contact label at each window time
     e_w = np.sum((np.asarray(x_hat) - x) ** 2, axis=-1)
     c = ws.batch.contact
@@ -149,9 +153,10 @@ def test_metrics_against_an_independent_recomputation(results):
 def test_variants_and_baselines_present(results):
     res = [r for _, r in results[0]]
     assert set(res[0]["splits"]) == {"in_distribution", "ood"}
-    assert set(res[0]["splits"]["ood"]) == {"residual", "residual (hard gate)",
+    assert set(res[0]["splits"]["ood"]) == {"residual", "residual (hard gate)", "hold @ residual",
                                             "DMDc @ residual", "SINDYc @ residual"}
-    assert set(res[1]["splits"]["ood"]) == {"blackbox", "DMDc @ blackbox", "SINDYc @ blackbox"}
+    assert set(res[1]["splits"]["ood"]) == {"blackbox", "hold @ blackbox", "DMDc @ blackbox",
+                                            "SINDYc @ blackbox"}
     for r in res:
         for split in r["splits"].values():
             for var in split.values():
