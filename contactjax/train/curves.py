@@ -1,0 +1,177 @@
+"""When did a run converge? Time-to-convergence read from a run's metrics.jsonl.
+
+    python -m contactjax.train.curves RUN_DIR [RUN_DIR ...] [--tol 0.02] [--json FILE]
+
+A run converged in a held-out term (eval records) at the first evaluation from which every later
+evaluation stays within `tol` (relative) of the best value the run reached. That alone would call
+any run converged at its end, so a run whose last quarter of evaluations still improved on the
+best of the earlier ones by more than `tol` is reported as still improving, not converged, and
+a run with fewer than `MIN_EVALS` evaluations of a term is not judged at all. The row "all" is
+the last of the terms' convergence steps, when every reconstruction and dynamics term converged
+(the total and the contact term are left out of it: a contact classifier that over-fits raises
+both while the model still improves).
+
+Wall time is the trainer's own clock, stitched over resumed segments: each process logs
+`wall_s` from the start of its training loop (evaluations included) and a "compiled" event;
+the time of step s is the sum of the earlier segments' last `wall_s` and compile times plus this
+segment's compile time and `wall_s` (linearly interpolated between train records). Simulating
+the data pool before training is not in the log and not counted. Runs of one sweep share their
+program, so each run's clock is the sweep's.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from contactjax.train.engine import read_metrics
+
+TERMS = ("loss", "dynamics", "mask_m", "mask_e", "flow_m", "flow_e", "contact")
+MODEL_TERMS = ("dynamics", "mask_m", "mask_e", "flow_m", "flow_e")  # the row "all"
+MIN_EVALS = 4
+
+
+def wall_clock(records: Sequence[dict[str, Any]]) -> tuple[np.ndarray, np.ndarray]:
+    """(steps, seconds) of every train record, on one clock across resumed segments.
+
+    Args:
+      records: all records of a metrics.jsonl in file order (`read_metrics(path, None)`).
+    """
+    steps, secs = [], []
+    offset = 0.0  # finished segments' time
+    seg_compile, seg_last = 0.0, 0.0
+    for r in records:
+        if r.get("kind") == "event" and r.get("event") == "compiled":
+            offset += seg_compile + seg_last  # a new process starts a new segment
+            seg_compile, seg_last = float(r.get("compile_s", 0.0)), 0.0
+        elif r.get("kind") == "train" and "wall_s" in r:
+            seg_last = float(r["wall_s"])
+            steps.append(int(r["step"]))
+            secs.append(offset + seg_compile + seg_last)
+    return np.asarray(steps, np.int64), np.asarray(secs, np.float64)
+
+
+def converged_at(steps: Sequence[int], values: Sequence[float], tol: float
+                 ) -> dict[str, Any]:
+    """Convergence of one held-out curve (lower is better).
+
+    Returns {"step": first step from which every value is within tol of the best (None if the
+    curve is too short or non-finite), "best", "final", "still_improving": the last quarter of
+    the evaluations improved on the earlier best by more than tol}.
+
+    Raises:
+      ValueError: tol not in (0, 1), or steps and values of different lengths.
+    """
+    if not 0.0 < tol < 1.0:
+        raise ValueError(f"tol: expected a relative tolerance in (0, 1), got {tol}")
+    s = np.asarray(steps, np.int64)
+    v = np.asarray(values, np.float64)
+    if s.shape != v.shape or s.ndim != 1:
+        raise ValueError(f"steps and values: expected equal 1-d lengths, got {s.shape} and "
+                         f"{v.shape}")
+    if len(v) < 2 or not np.all(np.isfinite(v)):
+        return {"step": None, "best": None, "final": None, "still_improving": None}
+    best = float(v.min())
+    within = v <= best + tol * abs(best)
+    # first index from which every later value is within tol of the best
+    tail_ok = np.flip(np.cumprod(np.flip(within)).astype(bool))
+    first = int(np.argmax(tail_ok))
+    q = max(1, len(v) // 4)
+    early_best = float(v[:-q].min())
+    still = bool(early_best - float(v[-q:].min()) > tol * abs(early_best))
+    return {"step": int(s[first]), "best": best, "final": float(v[-1]),
+            "still_improving": still}
+
+
+def run_convergence(run_dir: str | Path, tol: float = 0.02,
+                    terms: Sequence[str] = TERMS) -> list[dict[str, Any]]:
+    """One row per held-out term of a run: convergence step, its wall time, best and final value.
+
+    Raises:
+      FileNotFoundError: no metrics.jsonl in run_dir.
+      ValueError: it holds no eval records.
+    """
+    path = Path(run_dir) / "metrics.jsonl"
+    if not path.exists():
+        raise FileNotFoundError(f"run_dir: no metrics.jsonl in {run_dir}")
+    records = read_metrics(path, None)
+    evals = [r for r in records if r.get("kind") == "eval"]
+    if not evals:
+        raise ValueError(f"{path}: no eval records (the run evaluated nothing)")
+    t_steps, t_secs = wall_clock(records)
+    total_s = float(t_secs[-1]) if len(t_secs) else math.nan
+    last_step = int(t_steps[-1]) if len(t_steps) else 0
+    rows = []
+    for term in terms:
+        pts = [(int(r["step"]), float(r[term])) for r in evals
+               if isinstance(r.get(term), int | float)]
+        if not pts:
+            continue
+        steps, vals = zip(*pts, strict=True)
+        c = converged_at(steps, vals, tol)
+        at = c["step"]
+        wall = (float(np.interp(at, t_steps, t_secs)) if at is not None and len(t_steps)
+                else None)
+        converged = (None if len(pts) < MIN_EVALS or at is None
+                     else c["still_improving"] is False)
+        rows.append({"run": str(run_dir), "term": term, "evals": len(pts),
+                     "converged": converged, "step": at,
+                     "minutes": None if wall is None else wall / 60.0,
+                     "best": c["best"], "final": c["final"],
+                     "last_step": last_step, "total_minutes": total_s / 60.0})
+    model_rows = [r for r in rows if r["term"] in MODEL_TERMS]
+    if model_rows:
+        flags = [r["converged"] for r in model_rows]
+        done = all(f is True for f in flags)
+        at = max(r["step"] for r in model_rows) if done else None
+        rows.append({"run": str(run_dir), "term": "all", "evals": min(r["evals"] for r in
+                                                                     model_rows),
+                     "converged": done if all(f is not None for f in flags) else None,
+                     "step": at,
+                     "minutes": (float(np.interp(at, t_steps, t_secs)) / 60.0
+                                 if at is not None and len(t_steps) else None),
+                     "best": None, "final": None, "last_step": last_step,
+                     "total_minutes": total_s / 60.0})
+    return rows
+
+
+def _fmt(v: Any) -> str:
+    if v is None:
+        return "-"
+    if isinstance(v, float):
+        return f"{v:.4g}"
+    return str(v)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("run_dirs", nargs="+", type=Path)
+    p.add_argument("--tol", type=float, default=0.02,
+                   help="relative tolerance around the best held-out value (default 0.02)")
+    p.add_argument("--json", type=Path, default=None, help="write the rows here")
+    args = p.parse_args(argv)
+    rows = []
+    for d in args.run_dirs:
+        try:
+            rows.extend(run_convergence(d, args.tol))
+        except (FileNotFoundError, ValueError) as e:
+            p.error(str(e))
+    cols = ["run", "term", "evals", "converged", "step", "minutes", "best", "final",
+            "last_step", "total_minutes"]
+    print("| " + " | ".join(cols) + " |\n|" + "---|" * len(cols))
+    for r in rows:
+        print("| " + " | ".join(_fmt(r[c]) for c in cols) + " |")
+    if args.json is not None:
+        args.json.write_text(json.dumps({"tol": args.tol, "rows": rows}, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

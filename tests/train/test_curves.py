@@ -1,0 +1,90 @@
+"""Time-to-convergence from metrics.jsonl (contactjax.train.curves)."""
+
+import json
+
+import numpy as np
+import pytest
+
+from contactjax.train import curves as cv
+
+
+def _brute_first_within(values, tol):
+    best = min(values)
+    for k in range(len(values)):
+        if all(v <= best + tol * abs(best) for v in values[k:]):
+            return k
+    return None
+
+
+@pytest.mark.parametrize("tau", [300.0, 1500.0])
+def test_converged_at_matches_a_brute_force_scan(tau):
+    steps = np.arange(1, 17) * 1000
+    rng = np.random.default_rng(0)
+    vals = 0.1 + np.exp(-steps / tau) + 1e-4 * rng.standard_normal(steps.size)
+    c = cv.converged_at(steps, vals, 0.02)
+    k = _brute_first_within(list(vals), 0.02)
+    assert c["step"] == steps[k] and c["best"] == pytest.approx(vals.min())
+    assert c["final"] == pytest.approx(vals[-1]) and c["still_improving"] is False
+
+
+def test_a_curve_still_falling_is_flagged():
+    steps = np.arange(1, 9) * 100
+    c = cv.converged_at(steps, 1.0 - 0.1 * np.arange(8), 0.02)
+    assert c["step"] == 800 and c["still_improving"] is True
+
+
+def test_converged_at_edge_cases_and_errors():
+    assert cv.converged_at([1, 2, 3], [1.0, np.nan, 0.5], 0.02)["step"] is None
+    assert cv.converged_at([1], [1.0], 0.02)["step"] is None
+    with pytest.raises(ValueError, match="tol"):
+        cv.converged_at([1, 2], [1.0, 1.0], 0.0)
+    with pytest.raises(ValueError, match="equal 1-d lengths"):
+        cv.converged_at([1, 2], [1.0], 0.1)
+
+
+def _records():
+    """Two process segments: compile 10 s, steps 100 and 200 at 4 s and 8 s; then a resume from
+    200 that compiles in 5 s and logs step 300 at 3 s."""
+    recs = [{"kind": "event", "step": 0, "event": "compiled", "compile_s": 10.0},
+            {"kind": "train", "step": 100, "wall_s": 4.0},
+            {"kind": "train", "step": 200, "wall_s": 8.0},
+            {"kind": "event", "step": 200, "event": "compiled", "compile_s": 5.0},
+            {"kind": "train", "step": 300, "wall_s": 3.0}]
+    return recs
+
+
+def test_wall_clock_stitches_resumed_segments():
+    steps, secs = cv.wall_clock(_records())
+    np.testing.assert_array_equal(steps, [100, 200, 300])
+    np.testing.assert_allclose(secs, [14.0, 18.0, 18.0 + 5.0 + 3.0])
+
+
+def test_run_convergence_reads_a_metrics_file(tmp_path):
+    recs = _records()
+    for step, dyn in ((100, 1.0), (150, 0.5), (200, 0.3), (250, 0.3), (300, 0.3)):
+        recs.append({"kind": "eval", "step": step, "dynamics": dyn, "mask_m": 0.1,
+                     "mask_e": 0.1, "flow_m": 0.1, "flow_e": 0.1, "contact": 0.4, "loss": 1.0})
+    (tmp_path / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in recs))
+    rows = {r["term"]: r for r in cv.run_convergence(tmp_path, tol=0.02)}
+    assert rows["dynamics"]["converged"] is True and rows["dynamics"]["step"] == 200
+    assert rows["dynamics"]["minutes"] == pytest.approx(18.0 / 60.0)
+    assert rows["mask_m"]["step"] == 100
+    # "all": the last of the model terms' steps; the total and contact do not count
+    assert rows["all"]["converged"] is True and rows["all"]["step"] == 200
+    assert rows["all"]["total_minutes"] == pytest.approx(26.0 / 60.0)
+    # at step 150 the clock is interpolated between the train records at 100 and 200
+    late = [dict(r) for r in recs]
+    for r in late:
+        if r.get("kind") == "eval" and r["step"] >= 150:
+            r["dynamics"] = 0.5 if r["step"] == 150 else 0.49
+    (tmp_path / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in late))
+    row = {r["term"]: r for r in cv.run_convergence(tmp_path, tol=0.05)}["dynamics"]
+    assert row["step"] == 150 and row["minutes"] == pytest.approx(16.0 / 60.0)
+
+
+def test_run_convergence_errors(tmp_path):
+    with pytest.raises(FileNotFoundError, match="metrics.jsonl"):
+        cv.run_convergence(tmp_path)
+    (tmp_path / "metrics.jsonl").write_text(json.dumps(_records()[1]) + "\n")
+    with pytest.raises(ValueError, match="no eval records"):
+        cv.run_convergence(tmp_path)
