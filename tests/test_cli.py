@@ -76,3 +76,15 @@ def test_multi_host_arguments_are_checked_before_anything_runs(capsys, monkeypat
         capsys, ["train", "--preset", "quick", "--coordinator", "localhost:1234"])
     assert "process_id=3 is invalid" in _one_line_error(
         capsys, ["run", "--coordinator", "h:1", "--num-processes", "2", "--process-id", "3"])
+
+
+def test_python_dash_m_runs_the_same_cli():
+    import subprocess
+    import sys
+
+    out = subprocess.run([sys.executable, "-m", "contactjax", "--help"], capture_output=True,
+                         text=True, timeout=120)
+    assert out.returncode == 0 and "evaluate" in out.stdout and "generate" in out.stdout
+    bad = subprocess.run([sys.executable, "-m", "contactjax", "train", "--preset", "nope"],
+                         capture_output=True, text=True, timeout=120)
+    assert bad.returncode != 0 and "nope" in bad.stderr
