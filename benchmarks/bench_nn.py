@@ -12,7 +12,9 @@ Optimizers: ours is `adamw` with global-norm clipping, warm-up + cosine schedule
 decay mask and the non-finite guard; the comparison is `optax.chain(clip_by_global_norm,
 adamw(warmup_cosine_decay_schedule, mask=ndim>=2))`, which has no non-finite guard (ours does
 strictly more work). flax and optax are comparison-only imports; without them only our rows
-are printed.
+are printed. Timing alternates the two in rounds (A B, B A, ...: 6 rounds at the full size);
+`ratio` compares the best round medians, `ratio_rounds` is the mean of the per-round ratios with
+its 95% t interval [ratio_lo, ratio_hi], the noise the comparison has to beat.
 
     python benchmarks/bench_nn.py [--size small|full] [--out FILE] [--norm group|none|both]
 """
@@ -29,8 +31,10 @@ if __package__ in (None, ""):  # run as a script: make the repository root impor
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from benchmarks import _common as C
+from contactjax.eval.stats import t_interval
 
 H = W = 64
 K, C_FRAME = 3, 4
@@ -39,8 +43,8 @@ ENC = (32, 64, 128)
 DEC = (64, 32)
 OUT_CH = 3
 LR, WD, CLIP, WARMUP, TOTAL = 1e-3, 1e-4, 1.0, 100, 10_000
-SIZES = {"small": {"batch": 8, "repeats": 5, "min_time": 1.0},
-         "full": {"batch": 256, "repeats": 50, "min_time": 3.0}}
+SIZES = {"small": {"batch": 8, "repeats": 5, "min_time": 1.0, "rounds": 2},
+         "full": {"batch": 256, "repeats": 50, "min_time": 3.0, "rounds": 6}}
 
 
 def _loss(pred: jax.Array, target: jax.Array) -> jax.Array:
@@ -178,14 +182,16 @@ def prepare(impl: str, build, norm: bool, batch: int) -> dict[str, Any]:
 
 
 def measure(prepared: list[dict[str, Any]], size: dict) -> list[dict[str, Any]]:
-    """Times the prepared steps in the order A B ... B A (drift and clock warm-up hit both
-    alike); each row reports the better of its two medians."""
-    order = prepared + prepared[::-1]
-    for item in order:
-        t = C.time_fn(item["run"], repeats=size["repeats"], warmup=3, min_time=size["min_time"])
-        item["medians"].append(t["median_s"])
-        item["mins"].append(t["min_s"])
-        item["n"] += t["n"]
+    """Times the prepared steps in rounds A B, B A, A B, ... (drift and clock warm-up hit both
+    alike); each row reports the best of its round medians, and with two implementations the
+    first row gets the per-round ratios' mean and 95% t interval."""
+    for r in range(size["rounds"]):
+        for item in (prepared if r % 2 == 0 else prepared[::-1]):
+            t = C.time_fn(item["run"], repeats=size["repeats"], warmup=3,
+                          min_time=size["min_time"])
+            item["medians"].append(t["median_s"])
+            item["mins"].append(t["min_s"])
+            item["n"] += t["n"]
     rows = []
     for item in prepared:
         med = min(item["medians"])
@@ -193,8 +199,8 @@ def measure(prepared: list[dict[str, Any]], size: dict) -> list[dict[str, Any]]:
                      "params": item["params"], "compile_s": item["compile_s"],
                      "gflop": item["gflop"], "hlo_mb": item["hlo_mb"],
                      "step_ms": 1e3 * med, "min_ms": 1e3 * min(item["mins"]), "n": item["n"],
-                     # each pass's median, in A B .. B A order: their spread is the noise floor
-                     "pass_medians_ms": [1e3 * m for m in item["medians"]],
+                     # each round's median: their spread is the noise floor
+                     "round_medians_ms": [1e3 * m for m in item["medians"]],
                      "samples_per_s": item["batch"] / med,
                      "final_loss": float(item["carry"]["loss"])})
     return rows
@@ -210,7 +216,9 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     norms = {"group": [True], "none": [False], "both": [True, False]}[args.norm]
     notes = [f"input [{batch}, {H}, {W}, {K * C_FRAME}] float32, latents 2x{LATENT}, decoder "
              f"output [{2 * batch}, {H}, {W}, {OUT_CH}]; step = fwd + bwd + optimizer, jitted, "
-             "donated; ratio = ours / flax+optax step time (< 1: ours faster); gflop / hlo_mb: "
+             "donated; ratio = ours / flax+optax step time (< 1: ours faster), best round "
+             "medians; ratio_rounds [ratio_lo, ratio_hi]: mean per-round ratio, 95% t interval; "
+             "gflop / hlo_mb: "
              "XLA's static cost estimate (flops, bytes accessed) of the compiled step"]
     try:
         import flax
@@ -234,9 +242,13 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                     notes.append(f"param counts differ: ours {pair[0]['params']}, "
                                  f"flax {pair[1]['params']}")
                 pair[0]["ratio"] = pair[0]["step_ms"] / pair[1]["step_ms"]
+                per_round = np.divide(pair[0]["round_medians_ms"], pair[1]["round_medians_ms"])
+                ci = t_interval(per_round)
+                pair[0].update(ratio_rounds=ci.mean, ratio_lo=ci.lo, ratio_hi=ci.hi)
             rows.extend(pair)
     cols = ["impl", "norm", "batch", "params", "gflop", "hlo_mb", "compile_s", "step_ms",
-            "min_ms", "n", "samples_per_s", "ratio", "final_loss"]
+            "min_ms", "n", "samples_per_s", "ratio", "ratio_rounds", "ratio_lo", "ratio_hi",
+            "final_loss"]
     return C.report("nn: autoencoder train step", rows, args.out, notes=notes, columns=cols)
 
 
