@@ -21,7 +21,7 @@ from jax import lax
 from contactjax._types import Array, PyTree
 from contactjax.ode.controller import PIController, error_norm, initial_step, propose
 from contactjax.ode.dopri5 import DOPRI5, dense_weights
-from contactjax.ode.runge_kutta import rk_step
+from contactjax.ode.runge_kutta import combine, rk_stages, rk_step, weighted_sum
 
 # Result codes (Solution.status). Anything non-zero is a failure.
 SUCCESS = 0
@@ -184,6 +184,11 @@ def integrate(vf: VF, y0: PyTree, ts: Array, args: Any, opts: Options, *,
         record=rec0)
     idx = jnp.arange(n)
     per_step_fevals = len(tab.c) - 1 + (1 if opts.reset else 0)
+    # Landing with a reset needs f twice at the step's end: the FSAL stage f(t+h, y1) for the
+    # error estimate, and f after the landing (jumped state, next interval) for the next step.
+    # Both depend on y1 alone (b_s = 0), so they run as one batched evaluation: a step has 6
+    # sequential evaluations instead of 7 (the GPU cost of a small f is its launches).
+    pair_last = opts.land and opts.reset and tab.fsal
 
     def attempt(s: _State) -> _State:
         target = ts[s.next_i] if opts.land else t_end
@@ -192,7 +197,20 @@ def integrate(vf: VF, y0: PyTree, ts: Array, args: Any, opts: Options, *,
         lands = s.h + tiny >= remaining
         h_use = jnp.where(lands, remaining, s.h)
         hs = direction * h_use
-        y1, y_err, ks = rk_step(lambda y, t: fn(y, t, s.seg), s.t, s.y, s.f, hs, tab)
+        if pair_last:
+            ks = rk_stages(lambda y, t: fn(y, t, s.seg), s.t, s.y, s.f, hs, tab,
+                           n_stages=len(tab.c) - 1)
+            y1 = combine(s.y, hs, tab.b, ks)
+            y_jump = jump(y1, s.next_i) if jump is not None else y1
+            # the reset value is used only where the step lands, i.e. at (target, seg + 1)
+            pair = jax.vmap(fn)(jax.tree.map(lambda a, b: jnp.stack([a, b]), y1, y_jump),
+                                jnp.stack([s.t + hs, target]),
+                                jnp.stack([s.seg, jnp.minimum(s.seg + 1, n - 2)]))
+            ks.append(jax.tree.map(lambda v: v[0], pair))
+            f_reset = jax.tree.map(lambda v: v[1], pair)
+            y_err = weighted_sum(hs, tab.b_err, ks)
+        else:
+            y1, y_err, ks = rk_step(lambda y, t: fn(y, t, s.seg), s.t, s.y, s.f, hs, tab)
         err = error_norm(y_err, s.y, y1, opts.rtol, opts.atol)
         err = lax.stop_gradient(err)
         accept, h_next, prev_err = propose(ctrl, tab.order, h_use, err, s.prev_err,
@@ -243,9 +261,11 @@ def integrate(vf: VF, y0: PyTree, ts: Array, args: Any, opts: Options, *,
         t_new = jnp.where(accept, t1, s.t)
         seg_new = s.seg + landed.astype(i32) if opts.land else s.seg
         if jump is not None:
-            y_new = _where(landed, jump(y1, s.next_i), y_new)
+            y_new = _where(landed, y_jump if pair_last else jump(y1, s.next_i), y_new)
         f_new = _where(accept, ks[-1], s.f)
-        if opts.reset:
+        if pair_last:
+            f_new = _where(landed, f_reset, f_new)
+        elif opts.reset:
             f_new = _where(landed, fn(y_new, t_new, jnp.minimum(seg_new, n - 2)), f_new)
 
         stats = Stats(s.stats.num_steps + 1, s.stats.num_accepted + accept.astype(i32),
