@@ -519,7 +519,8 @@ def _decode(tp, v):
 
 def with_overrides(cfg: Config, assignments: Sequence[str]) -> Config:
     """`cfg` with dotted-path fields set, e.g. `["model.rollout_target=stop",
-    "train.loss_weights.contact=5"]`.
+    "train.loss_weights.contact=5", "sim.objects.0.mass_range=[0.2,0.4]"]` (a number indexes
+    a tuple).
 
     Each value is read as JSON when it parses (numbers, lists, true/false), else as a string;
     the result is rebuilt through `from_dict`, so every config check runs on it.
@@ -535,9 +536,12 @@ def with_overrides(cfg: Config, assignments: Sequence[str]) -> Config:
         keys = path.split(".")
         node = data
         for depth, key in enumerate(keys):
-            if not isinstance(node, dict) or key not in node:
+            if isinstance(node, list) and key.isdigit() and int(key) < len(node):
+                key = keys[depth] = int(key)
+            elif not isinstance(node, dict) or key not in node:
                 where = ".".join(keys[:depth]) or "Config"
-                valid = sorted(node) if isinstance(node, dict) else []
+                valid = (sorted(node) if isinstance(node, dict) else
+                         list(range(len(node))) if isinstance(node, list) else [])
                 raise ValueError(f"override {item!r}: {where} has no field {key!r}; "
                                  f"valid fields are {valid}")
             if depth < len(keys) - 1:

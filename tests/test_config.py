@@ -17,6 +17,8 @@ def test_overrides_set_nested_fields_with_typed_values():
     # everything not named is unchanged
     assert cfg.data == base.data and cfg.train.loss_weights.mask_m == base.train.loss_weights.mask_m
     assert with_overrides(base, []) == base
+    obj = with_overrides(base, ["sim.objects.0.mass_range=[0.2,0.4]"]).sim.objects[0]
+    assert obj.mass_range == (0.2, 0.4) and obj.kind == base.sim.objects[0].kind
 
 
 @pytest.mark.parametrize("item, match", [
@@ -25,6 +27,7 @@ def test_overrides_set_nested_fields_with_typed_values():
     ("nope.x=1", "Config has no field 'nope'"),
     ("model.latent_dim.x=1", "no field 'x'"),
     ("model.rollout_target=sideways", "rollout_target"),
+    ("sim.objects.7.mass_range=[0.1,0.2]", "no field '7'"),
 ])
 def test_overrides_reject_bad_paths_and_values(item, match):
     with pytest.raises(ValueError, match=match):
