@@ -356,8 +356,6 @@ def model_rollout(params: PyTree, spec: Any, x0: Array, u: Array, dt: Array, str
     return res.x[:, ::stride], res.status
 
 
-
-
 def _weighted_confusion(prob: Array, label: Array, w: Array) -> dict[str, Array]:
     """Confusion counts [H+1] weighted by w [B, H+1] (0 excludes a window)."""
     p, g = prob > 0.5, label > 0.5

@@ -130,13 +130,13 @@ def run_convergence(run_dir: str | Path, tol: float = 0.02,
     if model_rows:
         flags = [r["converged"] for r in model_rows]
         done = all(f is True for f in flags)
-        at = max(r["step"] for r in model_rows) if done else None
-        rows.append({"run": str(run_dir), "term": "all", "evals": min(r["evals"] for r in
-                                                                     model_rows),
+        # the last term to converge sets the run's step and time
+        last = max(model_rows, key=lambda r: r["step"]) if done else None
+        rows.append({"run": str(run_dir), "term": "all",
+                     "evals": min(r["evals"] for r in model_rows),
                      "converged": done if all(f is not None for f in flags) else None,
-                     "step": at,
-                     "minutes": (float(np.interp(at, t_steps, t_secs)) / 60.0
-                                 if at is not None and len(t_steps) else None),
+                     "step": None if last is None else last["step"],
+                     "minutes": None if last is None else last["minutes"],
                      "best": None, "final": None, "last_step": last_step,
                      "total_minutes": total_s / 60.0})
     return rows
