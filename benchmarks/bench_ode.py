@@ -163,7 +163,34 @@ def _ours(y0, params, ref, repeats, all_vmap: bool) -> list[dict[str, Any]]:
 
             rows.append(_time_jax(f"ours {mode} {batching}", fwd, lossgrad, (y0, params), ref,
                                   repeats, stats))
+    rows.append(_backsolve_inline(y0, params, ref, repeats))
     return rows
+
+
+def _backsolve_inline(y0, params, ref, repeats) -> dict[str, Any]:
+    """Backsolve with dL/dargs carried in the sequential stages (the internal variant that the
+    default's batched quadrature replaced), to measure the two in the same run."""
+    import jax
+    import jax.numpy as jnp
+
+    from contactjax.ode._loop import Options
+    from contactjax.ode.adjoint import solve_backsolve
+
+    ts = jnp.linspace(0.0, 1.0, T_SAVE)
+    opts = Options(rtol=RTOL, atol=ATOL, max_steps=MAX_STEPS)
+
+    def vf(y, t, seg, a):
+        with jax.default_matmul_precision("highest"):
+            return _mlp_jax(y, t, *a)
+
+    def fwd(y0, p):
+        return solve_backsolve(vf, y0, ts, (p,), opts, args_quadrature=False).ys
+
+    def lossgrad(y0, p):
+        return jax.value_and_grad(lambda p: _loss(fwd(y0, p)))(p)
+
+    return _time_jax("ours backsolve shared, args inline", fwd, lossgrad, (y0, params), ref,
+                     repeats)
 
 
 def _diffrax(y0, params, ref, repeats) -> list[dict[str, Any]]:

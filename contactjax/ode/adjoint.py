@@ -12,7 +12,9 @@
   Differential Equations", NeurIPS). The backward pass integrates the augmented system
   [y, a, dL/dargs] from ts[-1] to ts[0] with the same adaptive solver, landing on every save time
   to add that output's cotangent and to reset y to the stored forward value (the outputs are kept
-  anyway). Memory independent of the number of steps. Its gradients are APPROXIMATE: they are the
+  anyway). dL/dargs never feeds back into [y, a], so it is integrated as a quadrature outside
+  the sequential stages (one batched vjp per step) and left out of the step-size control (the
+  seminorm of Kidger, Chen & Lyons 2021). Memory independent of the number of steps. Its gradients are APPROXIMATE: they are the
   solution of the adjoint ODE to the solver's tolerance, not the gradient of the computed forward
   solution, and y is re-integrated backwards, which can drift on unstable dynamics.
 - "direct": plain reverse-mode through the solver's loop, run as a bounded `lax.scan` of max_steps
@@ -149,8 +151,13 @@ def y0_like(ys: PyTree) -> PyTree:
     return jax.tree.map(lambda x: x[0], ys)
 
 
-def solve_backsolve(vf: VF, y0: PyTree, ts: jax.Array, args: Any, opts: Options) -> Solution:
-    """Forward while_loop; backward: the continuous adjoint integrated from ts[-1] to ts[0]."""
+def solve_backsolve(vf: VF, y0: PyTree, ts: jax.Array, args: Any, opts: Options, *,
+                    args_quadrature: bool = True) -> Solution:
+    """Forward while_loop; backward: the continuous adjoint integrated from ts[-1] to ts[0].
+
+    args_quadrature: integrate dL/dargs as a quadrature (below); False carries it in the
+    sequential stages with y and a (the same values; kept to measure the two against each other).
+    """
     diff, other, treedef = partition(args)
     n = ts.shape[0]
     back_opts = opts._replace(land=True, reset=True)
@@ -172,25 +179,51 @@ def solve_backsolve(vf: VF, y0: PyTree, ts: jax.Array, args: Any, opts: Options)
         ybar = cot.ys
         ts_rev = ts[::-1]
 
+        # The augmented system [y, a, g]: dy/dt = f, da/dt = -a^T df/dy, dg/dt = -a^T df/dargs.
+        # g never feeds back, so it is integrated as a quadrature: the sequential stages pull a
+        # through df/dy only, and the step's -Σ_j b_j a_j^T df/dargs(y_j) is one vjp of f
+        # vmapped over the stages (the GPU cost of a small f is its launches: the args
+        # cotangent's matmuls and reductions leave the sequential chain, at the price of
+        # re-running f's forward at the 5 weighted stages).
         def aug(state, t, seg, dd):
-            y, a, _ = state
+            y, a = state
             # Backwards, `seg` counts landings from ts[-1]: forward interval n - 2 - seg.
-            fy, vjp = jax.vjp(lambda y_, p: vf_parts(y_, t, n - 2 - seg, p), y, dd)
-            ay, ap = vjp(a)
-            neg = lambda z: jax.tree.map(jnp.negative, z)  # noqa: E731
-            return fy, neg(ay), neg(ap)
+            fy, vjp = jax.vjp(lambda y_: vf_parts(y_, t, n - 2 - seg, dd), y)
+            (ay,) = vjp(a)
+            return fy, jax.tree.map(jnp.negative, ay)
+
+        def quad(states, tq, w, seg, dd):
+            y, a = states  # [S, ...] stage inputs
+            # dd is not vmapped, so the vjp sums the stages' cotangents: Σ_j w_j a_j^T df_j/dargs
+            stages = jax.vmap(lambda y_, t_, p: vf_parts(y_, t_, n - 2 - seg, p),
+                              in_axes=(0, 0, None))
+            _, vjp = jax.vjp(lambda p: stages(y, tq, p), dd)
+            (ap,) = vjp(jax.tree.map(lambda x: -w.reshape((-1,) + (1,) * (x.ndim - 1)) * x, a))
+            return ap
 
         def jump(state, j):
             i = n - 1 - j
-            _, a, g = state
+            _, a = state
             y_i = jax.tree.map(lambda buf: buf[i], ys)
             a = jax.tree.map(lambda a_, yb: a_ + yb[i], a, ybar)
-            return y_i, a, g
+            return y_i, a
 
-        state0 = (jax.tree.map(lambda x: x[-1], ys), jax.tree.map(lambda x: x[-1], ybar),
-                  jax.tree.map(jnp.zeros_like, d))
-        bsol, final, _ = integrate(aug, state0, ts_rev, d, back_opts, save=False, jump=jump)
-        _, a, g = final
+        def aug_inline(state, t, seg, dd):
+            y, a, _ = state
+            fy, vjp = jax.vjp(lambda y_, p: vf_parts(y_, t, n - 2 - seg, p), y, dd)
+            ay, ap = vjp(a)
+            return fy, jax.tree.map(jnp.negative, ay), jax.tree.map(jnp.negative, ap)
+
+        state0 = (jax.tree.map(lambda x: x[-1], ys), jax.tree.map(lambda x: x[-1], ybar))
+        g0 = jax.tree.map(jnp.zeros_like, d)
+        if args_quadrature:
+            bsol, final, _ = integrate(aug, state0, ts_rev, d, back_opts, save=False, jump=jump,
+                                       quad=quad, q0=g0)
+            (_, a), g = final
+        else:
+            bsol, (_, a, g), _ = integrate(
+                aug_inline, (*state0, g0), ts_rev, d, back_opts, save=False,
+                jump=lambda s, j: (*jump(s[:2], j), s[2]))
         ok = (bsol.status == SUCCESS) & (status == SUCCESS)
         # A failed backward solve must not look like a gradient.
         a = jax.tree.map(lambda x: jnp.where(ok, x, jnp.nan), a)

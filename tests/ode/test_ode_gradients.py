@@ -113,3 +113,49 @@ def test_control_gradients(mode):
         _, g1 = lg(x, jnp.zeros(TS.size).at[1].set(1.0))
         np.testing.assert_array_equal(np.asarray(g1[1][1:]), 0.0)
         assert np.all(np.asarray(g1[1][0]) != 0.0)
+
+
+def test_quadrature_component_matches_analytic_integral():
+    """y' = -k y, q' = |y|^2 (a quadrature: q never feeds back), landing on every ts with a jump
+    that doubles y at each landing; q(T) is the sum of the per-interval integrals."""
+    from contactjax.ode._loop import Options, integrate
+
+    with enable_x64():
+        k, y0 = 0.7, jnp.asarray([1.5, -0.4])
+        ts = jnp.asarray(TS)
+        opts = Options(rtol=1e-11, atol=1e-12, max_steps=400, land=True, reset=True)
+        vf = lambda y, t, seg, a: -a * y  # noqa: E731
+
+        def quad(ys, t, w, seg, a):  # Σ_j w_j q'(y_j), q' = |y|^2 (1 + seg)
+            return {"s": jnp.sum(w * jnp.sum(ys**2, axis=1)) * (1.0 + seg)}
+        sol, (y_end, q), _ = integrate(vf, y0, ts, k, opts, save=False,
+                                       jump=lambda y, i: 2.0 * y, quad=quad,
+                                       q0={"s": jnp.asarray(0.0)})
+        assert int(sol.status) == 0
+        expect, y_start = 0.0, np.asarray(y0)
+        for i, (a, b) in enumerate(zip(TS[:-1], TS[1:], strict=True)):
+            expect += (1.0 + i) * np.sum(y_start**2) * (1 - np.exp(-2 * k * (b - a))) / (2 * k)
+            y_start = 2.0 * y_start * np.exp(-k * (b - a))
+        np.testing.assert_allclose(q["s"], expect, rtol=1e-9)
+        np.testing.assert_allclose(y_end, y_start, rtol=1e-9)
+
+
+def test_backsolve_quadrature_equals_inline_args_cotangent():
+    """The batched quadrature for dL/dargs gives the inline form's gradient (same ODE)."""
+    from contactjax.ode._loop import Options
+    from contactjax.ode.adjoint import solve_backsolve
+
+    with enable_x64():
+        y0, p, scale = _problem()
+        opts = Options(rtol=1e-9, atol=1e-10, max_steps=400)
+        vf = lambda y, t, seg, a: _f(y, t, *a)  # noqa: E731
+
+        def grads(quadrature):
+            def loss(y0, a):
+                sol = solve_backsolve(vf, y0, jnp.asarray(TS), a, opts,
+                                      args_quadrature=quadrature)
+                return _loss(sol.ys)
+            return jax.jit(jax.grad(loss, argnums=(0, 1)))(y0, (p, scale))
+
+        for a, b in zip(jax.tree.leaves(grads(True)), jax.tree.leaves(grads(False)), strict=True):
+            np.testing.assert_allclose(a, b, rtol=1e-7, atol=1e-10)
