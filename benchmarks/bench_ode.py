@@ -391,6 +391,10 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     if jo and bs:
         notes.append(f"ours backsolve vs jax.experimental.ode adjoint: grad "
                      f"x{jo['grad_ms'] / bs['grad_ms']:.2f}")
+    inline = next((r for r in rows if r["method"] == "ours backsolve shared, args inline"), None)
+    if inline and bs:
+        notes.append(f"backsolve, dL/dargs as a batched quadrature vs carried inline: grad "
+                     f"x{inline['grad_ms'] / bs['grad_ms']:.2f} (> 1: the quadrature is faster)")
     notes += [
         "mem_MB: XLA memory_analysis (temp+args+outputs) of the loss+grad program; torch: "
         "max_memory_allocated",
