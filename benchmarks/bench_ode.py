@@ -133,36 +133,37 @@ def _ours(y0, params, ref, repeats, all_vmap: bool) -> list[dict[str, Any]]:
 
     ts = jnp.linspace(0.0, 1.0, T_SAVE)
     rows = []
-    for mode in ("checkpoint", "backsolve", "direct"):
-        for batching in ("shared", "vmap"):
-            if batching == "vmap" and mode != "checkpoint" and not all_vmap:
-                continue  # per-sample backsolve / direct are slow by construction (README)
-            kw = dict(rtol=RTOL, atol=ATOL, adjoint=mode, max_steps=MAX_STEPS,
-                      precision="highest")
+    variants = [(m, b, "") for m in ("checkpoint", "backsolve", "direct")
+                for b in ("shared", "vmap")] + [("backsolve", "shared", "bosh3")]
+    for mode, batching, back in variants:
+        if batching == "vmap" and mode != "checkpoint" and not all_vmap:
+            continue  # per-sample backsolve / direct are slow by construction (README)
+        kw = dict(rtol=RTOL, atol=ATOL, adjoint=mode, max_steps=MAX_STEPS,
+                  precision="highest", **({"backsolve_method": back} if back else {}))
 
-            if batching == "shared":
-                def sol_fn(y0, p, kw=kw):
-                    return solve(_mlp_jax, y0, ts, p, **kw)
-            else:
-                def sol_fn(y0, p, kw=kw):
-                    sol = jax.vmap(lambda y: solve(_mlp_jax, y, ts, p, **kw))(y0)
-                    return sol._replace(ys=jnp.swapaxes(sol.ys, 0, 1))
+        if batching == "shared":
+            def sol_fn(y0, p, kw=kw):
+                return solve(_mlp_jax, y0, ts, p, **kw)
+        else:
+            def sol_fn(y0, p, kw=kw):
+                sol = jax.vmap(lambda y: solve(_mlp_jax, y, ts, p, **kw))(y0)
+                return sol._replace(ys=jnp.swapaxes(sol.ys, 0, 1))
 
-            def fwd(y0, p, sol_fn=sol_fn):
-                return sol_fn(y0, p).ys
+        def fwd(y0, p, sol_fn=sol_fn):
+            return sol_fn(y0, p).ys
 
-            def lossgrad(y0, p, sol_fn=sol_fn):
-                return jax.value_and_grad(lambda p: _loss(sol_fn(y0, p).ys))(p)
+        def lossgrad(y0, p, sol_fn=sol_fn):
+            return jax.value_and_grad(lambda p: _loss(sol_fn(y0, p).ys))(p)
 
-            def stats(y0, p, sol_fn=sol_fn):
-                s = jax.jit(sol_fn)(y0, p)
-                st = jax.tree.map(np.asarray, s.stats)
-                return {"steps": float(np.mean(st.num_accepted)),
-                        "fevals": float(np.mean(st.num_fevals)),
-                        "status": int(np.max(np.asarray(s.status)))}
+        def stats(y0, p, sol_fn=sol_fn):
+            s = jax.jit(sol_fn)(y0, p)
+            st = jax.tree.map(np.asarray, s.stats)
+            return {"steps": float(np.mean(st.num_accepted)),
+                    "fevals": float(np.mean(st.num_fevals)),
+                    "status": int(np.max(np.asarray(s.status)))}
 
-            rows.append(_time_jax(f"ours {mode} {batching}", fwd, lossgrad, (y0, params), ref,
-                                  repeats, stats))
+        name = f"ours {mode} {batching}" + (f", {back} backward" if back else "")
+        rows.append(_time_jax(name, fwd, lossgrad, (y0, params), ref, repeats, stats))
     rows.append(_backsolve_inline(y0, params, ref, repeats))
     return rows
 
@@ -388,9 +389,10 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                      f"grad x{dfx['grad_ms'] / ours['grad_ms']:.2f}")
     jo = best("jax.experimental")
     bs = next((r for r in rows if r["method"] == "ours backsolve shared"), None)
-    if jo and bs:
-        notes.append(f"ours backsolve vs jax.experimental.ode adjoint: grad "
-                     f"x{jo['grad_ms'] / bs['grad_ms']:.2f}")
+    for r in rows if jo else []:
+        if r["method"].startswith("ours backsolve") and "grad_ms" in r:
+            notes.append(f"{r['method']} vs jax.experimental.ode adjoint: grad "
+                         f"x{jo['grad_ms'] / r['grad_ms']:.2f}")
     inline = next((r for r in rows if r["method"] == "ours backsolve shared, args inline"), None)
     if inline and bs:
         notes.append(f"backsolve, dL/dargs as a batched quadrature vs carried inline: grad "

@@ -324,6 +324,8 @@ class ODEConfig:
     atol: float = 1e-5
     max_steps: int = 256
     rk4_substeps: int = 2  # RK4 steps per save interval
+    # backsolve's backward pair (contactjax.ode.solve): "bosh3" halves its cost on dense ts
+    backsolve_method: Literal["dopri5", "bosh3"] = "dopri5"
 
     def __post_init__(self):
         o = "ODEConfig"
@@ -333,6 +335,7 @@ class ODEConfig:
         _check_range(o, "atol", self.atol, 0.0, 1.0, lo_open=True)
         _check_int(o, "max_steps", self.max_steps, 1, 1 << 20)
         _check_int(o, "rk4_substeps", self.rk4_substeps, 1, 1 << 10)
+        _check_choice(o, "backsolve_method", self.backsolve_method, {"dopri5", "bosh3"})
 
 
 @dataclass(frozen=True)

@@ -20,7 +20,7 @@ from jax import lax
 
 from contactjax._types import Array, PyTree
 from contactjax.ode.controller import PIController, error_norm, initial_step, propose
-from contactjax.ode.dopri5 import DOPRI5, dense_weights
+from contactjax.ode.dopri5 import DOPRI5, ButcherTableau, dense_weights
 from contactjax.ode.runge_kutta import combine, rk_stages, rk_step, weighted_sum
 
 # Result codes (Solution.status). Anything non-zero is a failure.
@@ -116,6 +116,8 @@ class Options(NamedTuple):
     controller: PIController = PIController()  # noqa: B008 - immutable NamedTuple
     land: bool = False  # step exactly onto every save time (else: dense output)
     reset: bool = False  # re-evaluate f after landing (the state or vector field jumps there)
+    # an embedded FSAL pair; dense output and the checkpoint record need DOPRI5
+    tableau: ButcherTableau = DOPRI5
 
 
 def _where(c: Array, a: PyTree, b: PyTree) -> PyTree:
@@ -155,7 +157,12 @@ def integrate(vf: VF, y0: PyTree, ts: Array, args: Any, opts: Options, *,
     """
     if quad is not None and (save or record):
         raise ValueError("integrate: a quadrature component needs save=False and record=False")
-    tab = DOPRI5
+    tab = opts.tableau
+    if tab != DOPRI5 and ((save and not opts.land) or record):
+        raise ValueError("integrate: dense output and the checkpoint record need the "
+                         "Dormand–Prince tableau")
+    if tab.b_err is None or not tab.fsal:
+        raise ValueError("integrate: the tableau must be an embedded FSAL pair")
     n = ts.shape[0]
     dtype = ts.dtype
     eps = jnp.finfo(dtype).eps

@@ -14,9 +14,11 @@
   to add that output's cotangent and to reset y to the stored forward value (the outputs are kept
   anyway). dL/dargs never feeds back into [y, a], so it is integrated as a quadrature outside
   the sequential stages (one batched vjp per step) and left out of the step-size control (the
-  seminorm of Kidger, Chen & Lyons 2021). Memory independent of the number of steps. Its gradients are APPROXIMATE: they are the
-  solution of the adjoint ODE to the solver's tolerance, not the gradient of the computed forward
-  solution, and y is re-integrated backwards, which can drift on unstable dynamics.
+  seminorm of Kidger, Chen & Lyons 2021). The backward pair is Dormand–Prince or, on request,
+  Bogacki–Shampine 3(2): half the sequential evaluations per step where the landings bound the
+  steps. Memory independent of the number of steps. Its gradients are APPROXIMATE: they are the
+  solution of the adjoint ODE to the solver's tolerance, not the gradient of the computed
+  forward solution, and y is re-integrated backwards, which can drift on unstable dynamics.
 - "direct": plain reverse-mode through the solver's loop, run as a bounded `lax.scan` of max_steps
   iterations (finished iterations skipped with `lax.cond`). Same gradient as "checkpoint" (up to
   rounding); memory and time grow with max_steps, not with the steps taken.
@@ -35,7 +37,7 @@ from jax import lax
 
 from contactjax._types import PyTree
 from contactjax.ode._loop import SUCCESS, VF, Options, Solution, integrate
-from contactjax.ode.dopri5 import DOPRI5, dense_weights
+from contactjax.ode.dopri5 import DOPRI5, ButcherTableau, dense_weights
 from contactjax.ode.runge_kutta import rk_stages
 
 
@@ -152,15 +154,17 @@ def y0_like(ys: PyTree) -> PyTree:
 
 
 def solve_backsolve(vf: VF, y0: PyTree, ts: jax.Array, args: Any, opts: Options, *,
+                    back_tableau: ButcherTableau = DOPRI5,
                     args_quadrature: bool = True) -> Solution:
     """Forward while_loop; backward: the continuous adjoint integrated from ts[-1] to ts[0].
 
+    back_tableau: the embedded pair of the backward solve (same rtol/atol and controller).
     args_quadrature: integrate dL/dargs as a quadrature (below); False carries it in the
     sequential stages with y and a (the same values; kept to measure the two against each other).
     """
     diff, other, treedef = partition(args)
     n = ts.shape[0]
-    back_opts = opts._replace(land=True, reset=True)
+    back_opts = opts._replace(land=True, reset=True, tableau=back_tableau)
 
     def vf_parts(y, t, seg, d):
         return vf(y, t, seg, combine_parts(d, other, treedef))

@@ -43,7 +43,8 @@ from contactjax.ode._loop import (
 )
 from contactjax.ode.adjoint import solve_backsolve, solve_checkpoint, solve_direct
 from contactjax.ode.controller import PIController
-from contactjax.ode.runge_kutta import RK4, combine, rk_stages
+from contactjax.ode.dopri5 import DOPRI5
+from contactjax.ode.runge_kutta import BOSH3, RK4, combine, rk_stages
 
 __all__ = [
     "INVALID_TS", "MAX_STEPS_REACHED", "NONFINITE", "STATUS_MESSAGES", "STEP_SIZE_UNDERFLOW",
@@ -53,6 +54,7 @@ __all__ = [
 
 METHODS = ("dopri5", "rk4")
 ADJOINTS = ("checkpoint", "backsolve", "direct")
+BACKSOLVE_METHODS = {"dopri5": DOPRI5, "bosh3": BOSH3}
 DEFAULT_CONTROLLER = PIController()
 PRECISIONS = (None, "default", "high", "highest", "bfloat16", "tensorfloat32", "float32")
 
@@ -64,7 +66,8 @@ class ODESolveError(RuntimeError):
 def config_kwargs(cfg: Any) -> dict[str, Any]:
     """Keyword arguments of odeint/solve from a contactjax.config.ODEConfig."""
     return dict(method=cfg.method, adjoint=cfg.adjoint, rtol=cfg.rtol, atol=cfg.atol,
-                max_steps=cfg.max_steps, rk4_substeps=cfg.rk4_substeps)
+                max_steps=cfg.max_steps, rk4_substeps=cfg.rk4_substeps,
+                backsolve_method=cfg.backsolve_method)
 
 
 # ------------------------------------------------------------------------------ validation
@@ -82,7 +85,8 @@ def _check_number(name: str, v: Any, *, positive: bool = True) -> float:
 
 def _prepare(func: Callable, y0: PyTree, ts: ArrayLike, args: tuple, *, method: str,
              adjoint: str, rtol: Any, atol: Any, max_steps: Any, rk4_substeps: Any,
-             precision: Any, u_example: PyTree | None = None) -> tuple[PyTree, Array]:
+             precision: Any, backsolve_method: str,
+             u_example: PyTree | None = None) -> tuple[PyTree, Array]:
     """Host-side checks of everything the docstrings promise; returns (y0, ts) as arrays."""
     if not callable(func):
         raise TypeError(f"func must be callable, got {type(func).__name__}")
@@ -90,6 +94,9 @@ def _prepare(func: Callable, y0: PyTree, ts: ArrayLike, args: tuple, *, method: 
         raise ValueError(f"method must be one of {METHODS}, got {method!r}")
     if adjoint not in ADJOINTS:
         raise ValueError(f"adjoint must be one of {ADJOINTS}, got {adjoint!r}")
+    if backsolve_method not in BACKSOLVE_METHODS:
+        raise ValueError(f"backsolve_method must be one of {tuple(BACKSOLVE_METHODS)}, got "
+                         f"{backsolve_method!r}")
     if precision not in PRECISIONS:
         raise ValueError(f"precision must be one of {PRECISIONS}, got {precision!r}")
     _check_number("rtol", rtol)
@@ -174,13 +181,15 @@ def _cast_like(out: PyTree, y: PyTree) -> PyTree:
 
 def _run(vf: Callable, y0: PyTree, ts: Array, args: Any, *, method: str, adjoint: str,
          rtol: float, atol: float, max_steps: int, rk4_substeps: int, land: bool, reset: bool,
-         controller: PIController) -> Solution:
+         controller: PIController, backsolve_method: str) -> Solution:
     if method == "rk4":
         return _solve_rk4(vf, y0, ts, args, rk4_substeps, checkpoint=adjoint == "checkpoint")
     opts = Options(rtol=float(rtol), atol=float(atol), max_steps=int(max_steps),
                    controller=controller, land=land, reset=reset)
-    impl = {"checkpoint": solve_checkpoint, "backsolve": solve_backsolve,
-            "direct": solve_direct}[adjoint]
+    if adjoint == "backsolve":
+        return solve_backsolve(vf, y0, ts, args, opts,
+                               back_tableau=BACKSOLVE_METHODS[backsolve_method])
+    impl = {"checkpoint": solve_checkpoint, "direct": solve_direct}[adjoint]
     return impl(vf, y0, ts, args, opts)
 
 
@@ -238,7 +247,8 @@ def _raise_if_failed(sol: Solution, where: str) -> None:
 def solve(func: Callable, y0: PyTree, ts: ArrayLike, *args: Any, method: str = "dopri5",
           rtol: float = 1e-5, atol: float = 1e-6, max_steps: int = 1024,
           adjoint: str = "checkpoint", dense: bool = True, precision: str | None = "highest",
-          rk4_substeps: int = 2, controller: PIController = DEFAULT_CONTROLLER) -> Solution:
+          rk4_substeps: int = 2, controller: PIController = DEFAULT_CONTROLLER,
+          backsolve_method: str = "dopri5") -> Solution:
     """Solves dy/dt = func(y, t, *args) and returns y at every ts with status and statistics.
 
     Never raises on numerical failure (works inside jit); bad inputs raise before tracing.
@@ -259,6 +269,11 @@ def solve(func: Callable, y0: PyTree, ts: ArrayLike, *args: Any, method: str = "
       precision: matmul precision used while tracing func (see module docstring), or None.
       rk4_substeps: RK4 steps per save interval (method="rk4").
       controller: PIController constants.
+      backsolve_method: the embedded pair of backsolve's backward solve (adjoint="backsolve"
+        only; same rtol/atol): "dopri5" (the forward's) or "bosh3" (Bogacki–Shampine 3(2),
+        half the sequential evaluations per step). The backward lands on every save time, so
+        with dense save times its steps are bounded by the spacing, not by accuracy, and
+        "bosh3" then takes as many steps for half the cost; with few save times it takes more.
 
     Returns:
       Solution(ys: pytree with leading [N]; status: int32; stats: Stats; t_final).
@@ -268,7 +283,8 @@ def solve(func: Callable, y0: PyTree, ts: ArrayLike, *args: Any, method: str = "
         method/adjoint/precision, non-floating y0, func output not matching y0.
     """
     y0, ts = _prepare(func, y0, ts, args, method=method, adjoint=adjoint, rtol=rtol, atol=atol,
-                      max_steps=max_steps, rk4_substeps=rk4_substeps, precision=precision)
+                      max_steps=max_steps, rk4_substeps=rk4_substeps, precision=precision,
+                      backsolve_method=backsolve_method)
     f = _with_precision(func, precision)
 
     def vf(y, t, seg, a):
@@ -276,7 +292,7 @@ def solve(func: Callable, y0: PyTree, ts: ArrayLike, *args: Any, method: str = "
 
     return _run(vf, y0, ts, tuple(args), method=method, adjoint=adjoint, rtol=rtol, atol=atol,
                 max_steps=max_steps, rk4_substeps=rk4_substeps, land=not dense, reset=False,
-                controller=controller)
+                controller=controller, backsolve_method=backsolve_method)
 
 
 def odeint(func: Callable, y0: PyTree, ts: ArrayLike, *args: Any, **kwargs: Any) -> PyTree:
@@ -298,7 +314,8 @@ def solve_controls(func: Callable, y0: PyTree, ts: ArrayLike, us: PyTree, *args:
                    method: str = "dopri5", rtol: float = 1e-5, atol: float = 1e-6,
                    max_steps: int = 1024, adjoint: str = "checkpoint",
                    precision: str | None = "highest", rk4_substeps: int = 2,
-                   controller: PIController = DEFAULT_CONTROLLER) -> Solution:
+                   controller: PIController = DEFAULT_CONTROLLER,
+                   backsolve_method: str = "dopri5") -> Solution:
     """Integrates dy/dt = func(y, t, u_i, *args) with u_i held on [ts[i], ts[i+1]].
 
     The solver lands exactly on every ts[i] and restarts there (a fresh f evaluation with the new
@@ -329,7 +346,7 @@ def solve_controls(func: Callable, y0: PyTree, ts: ArrayLike, us: PyTree, *args:
     u_example = jax.tree.map(lambda u: u[0], us)
     y0, ts = _prepare(func, y0, ts, args, method=method, adjoint=adjoint, rtol=rtol, atol=atol,
                       max_steps=max_steps, rk4_substeps=rk4_substeps, precision=precision,
-                      u_example=u_example)
+                      backsolve_method=backsolve_method, u_example=u_example)
     f = _with_precision(func, precision)
 
     def vf(y, t, seg, a):
@@ -340,7 +357,7 @@ def solve_controls(func: Callable, y0: PyTree, ts: ArrayLike, us: PyTree, *args:
 
     return _run(vf, y0, ts, (us, *args), method=method, adjoint=adjoint, rtol=rtol, atol=atol,
                 max_steps=max_steps, rk4_substeps=rk4_substeps, land=True, reset=True,
-                controller=controller)
+                controller=controller, backsolve_method=backsolve_method)
 
 
 def odeint_controls(func: Callable, y0: PyTree, ts: ArrayLike, us: PyTree, *args: Any,

@@ -24,6 +24,19 @@ RK4 = ButcherTableau(
     fsal=False,
 )
 
+# Bogacki & Shampine (1989), "A 3(2) pair of Runge-Kutta formulas", Appl. Math. Lett. 2(4):
+# 321-325. Four stages, FSAL, 3rd-order propagation with an embedded 2nd-order estimate: half
+# the sequential evaluations of Dormand–Prince per step, for solves whose steps are bounded by
+# landings rather than by accuracy (backsolve's backward pass over dense save times).
+BOSH3 = ButcherTableau(
+    c=(0.0, 1 / 2, 3 / 4, 1.0),
+    a=((), (1 / 2,), (0.0, 3 / 4), (2 / 9, 1 / 3, 4 / 9)),
+    b=(2 / 9, 1 / 3, 4 / 9, 0.0),
+    b_err=(2 / 9 - 7 / 24, 1 / 3 - 1 / 4, 4 / 9 - 1 / 3, -1 / 8),
+    order=3,
+    fsal=True,
+)
+
 VectorField = Callable[[PyTree, Array], PyTree]
 
 

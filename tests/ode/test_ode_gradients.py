@@ -11,6 +11,17 @@ from jax import enable_x64
 from contactjax.ode import odeint, odeint_controls
 
 MODES = ["checkpoint", "backsolve", "direct"]
+# every gradient mode plus backsolve with the Bogacki–Shampine backward pair, and RK4
+ALL = [*MODES, "backsolve-bosh3", "rk4"]
+
+
+def _kw(mode):
+    if mode == "rk4":
+        return dict(method="rk4", rk4_substeps=64)
+    if mode == "backsolve-bosh3":  # 3rd order: smaller steps at a given tolerance
+        return dict(adjoint="backsolve", backsolve_method="bosh3", rtol=1e-9, atol=1e-9,
+                    max_steps=4000)
+    return dict(adjoint=mode, **TOL)
 TS = np.array([0.0, 0.4, 0.5, 1.3, 2.0])
 TOL = dict(rtol=1e-10, atol=1e-10, max_steps=400)
 
@@ -51,8 +62,8 @@ def _grads():
     out = {}
     with enable_x64():
         y0, p, scale = _problem()
-        for mode in [*MODES, "rk4"]:
-            kw = dict(method="rk4", rk4_substeps=64) if mode == "rk4" else dict(adjoint=mode, **TOL)
+        for mode in ALL:
+            kw = _kw(mode)
 
             def loss(y0, p, scale, kw=kw):
                 return _loss(odeint(_f, y0, TS, p, scale, **kw))
@@ -68,7 +79,7 @@ def _grads():
     return out
 
 
-@pytest.mark.parametrize("mode", [*MODES, "rk4"])
+@pytest.mark.parametrize("mode", ALL)
 def test_gradient_matches_finite_differences(mode):
     _, _, ad, fd = _grads()[mode]
     assert ad == pytest.approx(fd, rel=1e-5)
@@ -78,9 +89,10 @@ def test_checkpoint_equals_direct_and_backsolve_is_close():
     g = {m: _grads()[m][1] for m in MODES}
     for a, b in zip(jax.tree.leaves(g["checkpoint"]), jax.tree.leaves(g["direct"]), strict=True):
         np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-11)
-    for a, b in zip(jax.tree.leaves(g["checkpoint"]), jax.tree.leaves(g["backsolve"]),
-                    strict=True):
-        np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-8)
+    for other in ("backsolve", "backsolve-bosh3"):
+        for a, b in zip(jax.tree.leaves(g["checkpoint"]), jax.tree.leaves(_grads()[other][1]),
+                        strict=True):
+            np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-8)
     vals = [_grads()[m][0] for m in MODES]
     assert vals[0] == vals[1] == pytest.approx(vals[2], rel=1e-13)
 
@@ -89,14 +101,14 @@ def _fc(y, t, u, k):
     return -k * y * jnp.abs(y) + u + 0.2 * jnp.cos(3 * t)
 
 
-@pytest.mark.parametrize("mode", [*MODES, "rk4"])
+@pytest.mark.parametrize("mode", ALL)
 def test_control_gradients(mode):
     """Gradients w.r.t. piecewise-constant controls, y0 and args; u jumps at every ts[i]."""
     with enable_x64():
         rng = np.random.default_rng(3)
         us = jnp.asarray(rng.normal(size=(TS.size - 1, 2)))
         y0 = jnp.asarray([0.5, -1.0])
-        kw = dict(method="rk4", rk4_substeps=64) if mode == "rk4" else dict(adjoint=mode, **TOL)
+        kw = _kw(mode)
 
         def loss(x, wts):
             ys = odeint_controls(_fc, x[0], TS, x[1], x[2], **kw)

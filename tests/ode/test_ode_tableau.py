@@ -5,7 +5,7 @@ import pytest
 from jax import enable_x64
 
 from contactjax.ode.dopri5 import DOPRI5, dense_weights
-from contactjax.ode.runge_kutta import RK4
+from contactjax.ode.runge_kutta import BOSH3, RK4
 
 
 def _matrix(tab):
@@ -31,7 +31,7 @@ def _conditions(w, a, c):
     ]
 
 
-@pytest.mark.parametrize("tab", [DOPRI5, RK4], ids=["dopri5", "rk4"])
+@pytest.mark.parametrize("tab", [DOPRI5, RK4, BOSH3], ids=["dopri5", "rk4", "bosh3"])
 def test_row_sums_and_order(tab):
     a, c = _matrix(tab)
     np.testing.assert_allclose(a.sum(1), c, atol=1e-15)
@@ -39,8 +39,17 @@ def test_row_sums_and_order(tab):
     for val, expected, order in _conditions(b, a, c):
         if order <= tab.order:
             assert val == pytest.approx(expected, abs=1e-14)
-    if tab.order == 4:  # RK4 is not 5th order: some order-5 condition fails
-        assert any(abs(v - e) > 1e-3 for v, e, o in _conditions(b, a, c) if o == 5)
+    if tab.order < 5:  # not of a higher order: some condition of the next order fails
+        assert any(abs(v - e) > 1e-3 for v, e, o in _conditions(b, a, c) if o == tab.order + 1)
+
+
+def test_bosh3_embedded_pair_is_second_order_and_fsal():
+    a, c = _matrix(BOSH3)
+    b_hat = np.array(BOSH3.b) - np.array(BOSH3.b_err)
+    conds = _conditions(b_hat, a, c)
+    assert all(abs(v - e) < 1e-14 for v, e, o in conds if o <= 2)
+    assert any(abs(v - e) > 1e-6 for v, e, o in conds if o == 3)
+    np.testing.assert_allclose(a[-1], BOSH3.b, atol=0)
 
 
 def test_embedded_solution_is_exactly_fourth_order():
