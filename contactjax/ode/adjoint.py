@@ -12,13 +12,11 @@
   Differential Equations", NeurIPS). The backward pass integrates the augmented system
   [y, a, dL/dargs] from ts[-1] to ts[0] with the same adaptive solver, landing on every save time
   to add that output's cotangent and to reset y to the stored forward value (the outputs are kept
-  anyway). dL/dargs never feeds back into [y, a], so it is integrated as a quadrature outside
-  the sequential stages (one batched vjp per step) and left out of the step-size control (the
-  seminorm of Kidger, Chen & Lyons 2021). The backward pair is Dormand–Prince or, on request,
-  Bogacki–Shampine 3(2): half the sequential evaluations per step where the landings bound the
-  steps. Memory independent of the number of steps. Its gradients are APPROXIMATE: they are the
-  solution of the adjoint ODE to the solver's tolerance, not the gradient of the computed
-  forward solution, and y is re-integrated backwards, which can drift on unstable dynamics.
+  anyway). The backward pair is Dormand–Prince or, on request, Bogacki–Shampine 3(2): half the
+  sequential evaluations per step where the landings bound the steps. Memory independent of
+  the number of steps. Its gradients are APPROXIMATE: they are the solution of the adjoint ODE
+  to the solver's tolerance, not the gradient of the computed forward solution, and y is
+  re-integrated backwards, which can drift on unstable dynamics.
 - "direct": plain reverse-mode through the solver's loop, run as a bounded `lax.scan` of max_steps
   iterations (finished iterations skipped with `lax.cond`). Same gradient as "checkpoint" (up to
   rounding); memory and time grow with max_steps, not with the steps taken.
@@ -155,12 +153,14 @@ def y0_like(ys: PyTree) -> PyTree:
 
 def solve_backsolve(vf: VF, y0: PyTree, ts: jax.Array, args: Any, opts: Options, *,
                     back_tableau: ButcherTableau = DOPRI5,
-                    args_quadrature: bool = True) -> Solution:
+                    args_quadrature: bool = False) -> Solution:
     """Forward while_loop; backward: the continuous adjoint integrated from ts[-1] to ts[0].
 
     back_tableau: the embedded pair of the backward solve (same rtol/atol and controller).
-    args_quadrature: integrate dL/dargs as a quadrature (below); False carries it in the
-    sequential stages with y and a (the same values; kept to measure the two against each other).
+    args_quadrature: integrate dL/dargs as a quadrature outside the sequential stages (below)
+      instead of carrying it in them with y and a. Not the default: it re-runs f's forward at
+      the weighted stages, ~1.4x slower on the 2-core CPU (compute-bound); kept, with its
+      benchmark row, until a GPU run (launch-bound) says whether it pays there.
     """
     diff, other, treedef = partition(args)
     n = ts.shape[0]
@@ -184,14 +184,19 @@ def solve_backsolve(vf: VF, y0: PyTree, ts: jax.Array, args: Any, opts: Options,
         ts_rev = ts[::-1]
 
         # The augmented system [y, a, g]: dy/dt = f, da/dt = -a^T df/dy, dg/dt = -a^T df/dargs.
-        # g never feeds back, so it is integrated as a quadrature: the sequential stages pull a
-        # through df/dy only, and the step's -Σ_j b_j a_j^T df/dargs(y_j) is one vjp of f
-        # vmapped over the stages (the GPU cost of a small f is its launches: the args
-        # cotangent's matmuls and reductions leave the sequential chain, at the price of
-        # re-running f's forward at the 5 weighted stages).
+        def aug_inline(state, t, seg, dd):
+            y, a, _ = state
+            # Backwards, `seg` counts landings from ts[-1]: forward interval n - 2 - seg.
+            fy, vjp = jax.vjp(lambda y_, p: vf_parts(y_, t, n - 2 - seg, p), y, dd)
+            ay, ap = vjp(a)
+            return fy, jax.tree.map(jnp.negative, ay), jax.tree.map(jnp.negative, ap)
+
+        # With args_quadrature, g (which never feeds back) is a quadrature: the sequential
+        # stages pull a through df/dy only, and the step's -Σ_j b_j a_j^T df/dargs(y_j) is one
+        # vjp of f vmapped over the stages (fewer dependent kernel launches per step, at the
+        # price of re-running f's forward at the weighted stages); g leaves the error norm.
         def aug(state, t, seg, dd):
             y, a = state
-            # Backwards, `seg` counts landings from ts[-1]: forward interval n - 2 - seg.
             fy, vjp = jax.vjp(lambda y_: vf_parts(y_, t, n - 2 - seg, dd), y)
             (ay,) = vjp(a)
             return fy, jax.tree.map(jnp.negative, ay)
@@ -211,12 +216,6 @@ def solve_backsolve(vf: VF, y0: PyTree, ts: jax.Array, args: Any, opts: Options,
             y_i = jax.tree.map(lambda buf: buf[i], ys)
             a = jax.tree.map(lambda a_, yb: a_ + yb[i], a, ybar)
             return y_i, a
-
-        def aug_inline(state, t, seg, dd):
-            y, a, _ = state
-            fy, vjp = jax.vjp(lambda y_, p: vf_parts(y_, t, n - 2 - seg, p), y, dd)
-            ay, ap = vjp(a)
-            return fy, jax.tree.map(jnp.negative, ay), jax.tree.map(jnp.negative, ap)
 
         state0 = (jax.tree.map(lambda x: x[-1], ys), jax.tree.map(lambda x: x[-1], ybar))
         g0 = jax.tree.map(jnp.zeros_like, d)

@@ -153,7 +153,8 @@ def test_quadrature_component_matches_analytic_integral():
 
 
 def test_backsolve_quadrature_equals_inline_args_cotangent():
-    """The batched quadrature for dL/dargs gives the inline form's gradient (same ODE)."""
+    """The batched quadrature for dL/dargs (internal variant) gives the default inline form's
+    gradient (same ODE)."""
     from contactjax.ode._loop import Options
     from contactjax.ode.adjoint import solve_backsolve
 
