@@ -164,34 +164,7 @@ def _ours(y0, params, ref, repeats, all_vmap: bool) -> list[dict[str, Any]]:
 
         name = f"ours {mode} {batching}" + (f", {back} backward" if back else "")
         rows.append(_time_jax(name, fwd, lossgrad, (y0, params), ref, repeats, stats))
-    rows.append(_backsolve_quadrature(y0, params, ref, repeats))
     return rows
-
-
-def _backsolve_quadrature(y0, params, ref, repeats) -> dict[str, Any]:
-    """Backsolve with dL/dargs integrated as a batched quadrature outside the sequential stages
-    (an internal variant, contactjax.ode.adjoint.solve_backsolve), against the default."""
-    import jax
-    import jax.numpy as jnp
-
-    from contactjax.ode._loop import Options
-    from contactjax.ode.adjoint import solve_backsolve
-
-    ts = jnp.linspace(0.0, 1.0, T_SAVE)
-    opts = Options(rtol=RTOL, atol=ATOL, max_steps=MAX_STEPS)
-
-    def vf(y, t, seg, a):
-        with jax.default_matmul_precision("highest"):
-            return _mlp_jax(y, t, *a)
-
-    def fwd(y0, p):
-        return solve_backsolve(vf, y0, ts, (p,), opts, args_quadrature=True).ys
-
-    def lossgrad(y0, p):
-        return jax.value_and_grad(lambda p: _loss(fwd(y0, p)))(p)
-
-    return _time_jax("ours backsolve shared, args quadrature", fwd, lossgrad, (y0, params), ref,
-                     repeats)
 
 
 def _diffrax(y0, params, ref, repeats) -> list[dict[str, Any]]:
@@ -388,15 +361,10 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                      f"fwd x{dfx['fwd_ms'] / ours['fwd_ms']:.2f}, "
                      f"grad x{dfx['grad_ms'] / ours['grad_ms']:.2f}")
     jo = best("jax.experimental")
-    bs = next((r for r in rows if r["method"] == "ours backsolve shared"), None)
     for r in rows if jo else []:
         if r["method"].startswith("ours backsolve") and "grad_ms" in r:
             notes.append(f"{r['method']} vs jax.experimental.ode adjoint: grad "
                          f"x{jo['grad_ms'] / r['grad_ms']:.2f}")
-    quad = next((r for r in rows if r["method"] == "ours backsolve shared, args quadrature"), None)
-    if quad and bs:
-        notes.append(f"backsolve, dL/dargs as a batched quadrature vs carried inline: grad "
-                     f"x{bs['grad_ms'] / quad['grad_ms']:.2f} (> 1: the quadrature is faster)")
     notes += [
         "mem_MB: XLA memory_analysis (temp+args+outputs) of the loss+grad program; torch: "
         "max_memory_allocated",

@@ -41,8 +41,6 @@ STATUS_MESSAGES = {
 }
 
 VF = Callable[[PyTree, Array, Array, Any], PyTree]
-# quad(ys [S, ...], ts [S], w [S], seg, args) -> Σ_j w_j dq/dt(ys_j, ts_j), a pytree like q
-QuadSum = Callable[[PyTree, Array, Array, Array, Any], PyTree]
 
 
 class Stats(NamedTuple):
@@ -100,7 +98,6 @@ class _State(NamedTuple):
     seg: Array
     next_i: Array  # index of the next save time to land on (land mode)
     ys: PyTree
-    q: PyTree  # the quadrature component (None without one)
     done: Array
     status: Array
     stats: Stats
@@ -132,7 +129,6 @@ def _all_finite(tree: PyTree) -> Array:
 def integrate(vf: VF, y0: PyTree, ts: Array, args: Any, opts: Options, *,
               loop: str = "while", save: bool = True, record: bool = False,
               jump: Callable[[PyTree, Array], PyTree] | None = None,
-              quad: QuadSum | None = None, q0: PyTree = None,
               ) -> tuple[Solution, PyTree, Record | None]:
     """Adaptive Dormand–Prince 5(4) from ts[0] through ts[-1].
 
@@ -144,19 +140,10 @@ def integrate(vf: VF, y0: PyTree, ts: Array, args: Any, opts: Options, *,
         the controller's decisions are then held constant under differentiation).
       save: fill Solution.ys; record: also return the accepted steps (checkpoint adjoint).
       jump: jump(y, i) applied when landing on ts[i] (land mode), e.g. the adjoint's cotangent.
-      quad, q0: an optional quadrature q, started at q0, whose derivative depends on y but never
-        feeds back into it (the adjoint's dL/dargs): quad(ys, ts, w, seg, args) returns the
-        weighted sum Σ_j w_j dq/dt(ys_j, ts_j) over the step's stages j with a nonzero b_j, so
-        the caller evaluates them as ONE batched call per step (one round of kernel launches
-        instead of one per stage). q1 = q + h Σ_j b_j dq/dt_j. q is left out of the error norm
-        (a seminorm: Kidger, Chen & Lyons 2021, "'Hey, that's not an ODE': faster ODE adjoints
-        via seminorms", ICML) and not touched by `jump`. Needs save=False and record=False.
 
     Returns:
-      (Solution, final state: y, or (y, q) with a quadrature, Record or None).
+      (Solution, final state y, Record or None).
     """
-    if quad is not None and (save or record):
-        raise ValueError("integrate: a quadrature component needs save=False and record=False")
     tab = opts.tableau
     if tab != DOPRI5 and ((save and not opts.land) or record):
         raise ValueError("integrate: dense output and the checkpoint record need the "
@@ -197,7 +184,7 @@ def integrate(vf: VF, y0: PyTree, ts: Array, args: Any, opts: Options, *,
     i32 = jnp.int32
     s0 = _State(
         t=t0, y=y0, f=f0, h=h0.astype(dtype), prev_err=jnp.asarray(1.0, dtype),
-        rejected_last=jnp.array(False), seg=seg0, next_i=jnp.ones((), i32), ys=ys0, q=q0,
+        rejected_last=jnp.array(False), seg=seg0, next_i=jnp.ones((), i32), ys=ys0,
         done=status0 != SUCCESS, status=status0,
         stats=Stats(jnp.zeros((), i32), jnp.zeros((), i32), jnp.zeros((), i32),
                     jnp.asarray(2, i32)),
@@ -209,8 +196,6 @@ def integrate(vf: VF, y0: PyTree, ts: Array, args: Any, opts: Options, *,
     # Both depend on y1 alone (b_s = 0), so they run as one batched evaluation: a step has 6
     # sequential evaluations instead of 7 (the GPU cost of a small f is its launches).
     pair_last = opts.land and opts.reset and tab.fsal
-    # the quadrature's stages: those with a weight in the solution (Dormand–Prince: 1, 3-6)
-    q_stages = [j for j in range(len(tab.c)) if tab.b[j] != 0.0]
 
     def attempt(s: _State) -> _State:
         target = ts[s.next_i] if opts.land else t_end
@@ -219,10 +204,9 @@ def integrate(vf: VF, y0: PyTree, ts: Array, args: Any, opts: Options, *,
         lands = s.h + tiny >= remaining
         h_use = jnp.where(lands, remaining, s.h)
         hs = direction * h_use
-        stage_in = [] if quad is not None else None
         if pair_last:
             ks = rk_stages(lambda y, t: fn(y, t, s.seg), s.t, s.y, s.f, hs, tab,
-                           n_stages=len(tab.c) - 1, inputs=stage_in)
+                           n_stages=len(tab.c) - 1)
             y1 = combine(s.y, hs, tab.b, ks)
             y_jump = jump(y1, s.next_i) if jump is not None else y1
             # the reset value is used only where the step lands, i.e. at (target, seg + 1)
@@ -232,17 +216,8 @@ def integrate(vf: VF, y0: PyTree, ts: Array, args: Any, opts: Options, *,
             ks.append(jax.tree.map(lambda v: v[0], pair))
             f_reset = jax.tree.map(lambda v: v[1], pair)
             y_err = weighted_sum(hs, tab.b_err, ks)
-        elif quad is not None:
-            ks = rk_stages(lambda y, t: fn(y, t, s.seg), s.t, s.y, s.f, hs, tab, inputs=stage_in)
-            y1 = combine(s.y, hs, tab.b, ks)
-            y_err = weighted_sum(hs, tab.b_err, ks)
         else:
             y1, y_err, ks = rk_step(lambda y, t: fn(y, t, s.seg), s.t, s.y, s.f, hs, tab)
-        if quad is not None:
-            dq = quad(jax.tree.map(lambda *v: jnp.stack([v[j] for j in q_stages]), *stage_in),
-                      s.t + hs * jnp.asarray([tab.c[j] for j in q_stages], dtype),
-                      jnp.asarray([tab.b[j] for j in q_stages], dtype), s.seg, args)
-            q1 = jax.tree.map(lambda q, d: q + (hs * d).astype(q.dtype), s.q, dq)
         err = error_norm(y_err, s.y, y1, opts.rtol, opts.atol)
         err = lax.stop_gradient(err)
         accept, h_next, prev_err = propose(ctrl, tab.order, h_use, err, s.prev_err,
@@ -313,8 +288,7 @@ def integrate(vf: VF, y0: PyTree, ts: Array, args: Any, opts: Options, *,
             t=t_new, y=y_new, f=f_new, h=lax.stop_gradient(h_next.astype(dtype)),
             prev_err=prev_err, rejected_last=~accept, seg=seg_new,
             next_i=s.next_i + landed.astype(i32) if opts.land else s.next_i,
-            ys=ys, q=_where(accept, q1, s.q) if quad is not None else None,
-            done=finished | underflow | exhausted, status=status, stats=stats, record=rec)
+            ys=ys, done=finished | underflow | exhausted, status=status, stats=stats, record=rec)
 
     if loop == "while":
         s = lax.while_loop(lambda s: ~s.done, attempt, s0)
@@ -325,5 +299,4 @@ def integrate(vf: VF, y0: PyTree, ts: Array, args: Any, opts: Options, *,
         s, _ = lax.scan(body, s0, None, length=opts.max_steps)
     else:  # pragma: no cover - internal
         raise ValueError(f"loop must be 'while' or 'scan', got {loop!r}")
-    final = s.y if quad is None else (s.y, s.q)
-    return Solution(ys=s.ys, status=s.status, stats=s.stats, t_final=s.t), final, s.record
+    return Solution(ys=s.ys, status=s.status, stats=s.stats, t_final=s.t), s.y, s.record

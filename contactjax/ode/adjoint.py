@@ -152,15 +152,10 @@ def y0_like(ys: PyTree) -> PyTree:
 
 
 def solve_backsolve(vf: VF, y0: PyTree, ts: jax.Array, args: Any, opts: Options, *,
-                    back_tableau: ButcherTableau = DOPRI5,
-                    args_quadrature: bool = False) -> Solution:
+                    back_tableau: ButcherTableau = DOPRI5) -> Solution:
     """Forward while_loop; backward: the continuous adjoint integrated from ts[-1] to ts[0].
 
     back_tableau: the embedded pair of the backward solve (same rtol/atol and controller).
-    args_quadrature: integrate dL/dargs as a quadrature outside the sequential stages (below)
-      instead of carrying it in them with y and a. Not the default: it re-runs f's forward at
-      the weighted stages, ~1.4x slower on the 2-core CPU (compute-bound); kept, with its
-      benchmark row, until a GPU run (launch-bound) says whether it pays there.
     """
     diff, other, treedef = partition(args)
     n = ts.shape[0]
@@ -184,49 +179,24 @@ def solve_backsolve(vf: VF, y0: PyTree, ts: jax.Array, args: Any, opts: Options,
         ts_rev = ts[::-1]
 
         # The augmented system [y, a, g]: dy/dt = f, da/dt = -a^T df/dy, dg/dt = -a^T df/dargs.
-        def aug_inline(state, t, seg, dd):
+        def aug(state, t, seg, dd):
             y, a, _ = state
             # Backwards, `seg` counts landings from ts[-1]: forward interval n - 2 - seg.
             fy, vjp = jax.vjp(lambda y_, p: vf_parts(y_, t, n - 2 - seg, p), y, dd)
             ay, ap = vjp(a)
             return fy, jax.tree.map(jnp.negative, ay), jax.tree.map(jnp.negative, ap)
 
-        # With args_quadrature, g (which never feeds back) is a quadrature: the sequential
-        # stages pull a through df/dy only, and the step's -Σ_j b_j a_j^T df/dargs(y_j) is one
-        # vjp of f vmapped over the stages (fewer dependent kernel launches per step, at the
-        # price of re-running f's forward at the weighted stages); g leaves the error norm.
-        def aug(state, t, seg, dd):
-            y, a = state
-            fy, vjp = jax.vjp(lambda y_: vf_parts(y_, t, n - 2 - seg, dd), y)
-            (ay,) = vjp(a)
-            return fy, jax.tree.map(jnp.negative, ay)
-
-        def quad(states, tq, w, seg, dd):
-            y, a = states  # [S, ...] stage inputs
-            # dd is not vmapped, so the vjp sums the stages' cotangents: Σ_j w_j a_j^T df_j/dargs
-            stages = jax.vmap(lambda y_, t_, p: vf_parts(y_, t_, n - 2 - seg, p),
-                              in_axes=(0, 0, None))
-            _, vjp = jax.vjp(lambda p: stages(y, tq, p), dd)
-            (ap,) = vjp(jax.tree.map(lambda x: -w.reshape((-1,) + (1,) * (x.ndim - 1)) * x, a))
-            return ap
-
         def jump(state, j):
             i = n - 1 - j
-            _, a = state
+            _, a, g = state
             y_i = jax.tree.map(lambda buf: buf[i], ys)
             a = jax.tree.map(lambda a_, yb: a_ + yb[i], a, ybar)
-            return y_i, a
+            return y_i, a, g
 
-        state0 = (jax.tree.map(lambda x: x[-1], ys), jax.tree.map(lambda x: x[-1], ybar))
-        g0 = jax.tree.map(jnp.zeros_like, d)
-        if args_quadrature:
-            bsol, final, _ = integrate(aug, state0, ts_rev, d, back_opts, save=False, jump=jump,
-                                       quad=quad, q0=g0)
-            (_, a), g = final
-        else:
-            bsol, (_, a, g), _ = integrate(
-                aug_inline, (*state0, g0), ts_rev, d, back_opts, save=False,
-                jump=lambda s, j: (*jump(s[:2], j), s[2]))
+        state0 = (jax.tree.map(lambda x: x[-1], ys), jax.tree.map(lambda x: x[-1], ybar),
+                  jax.tree.map(jnp.zeros_like, d))
+        bsol, final, _ = integrate(aug, state0, ts_rev, d, back_opts, save=False, jump=jump)
+        _, a, g = final
         ok = (bsol.status == SUCCESS) & (status == SUCCESS)
         # A failed backward solve must not look like a gradient.
         a = jax.tree.map(lambda x: jnp.where(ok, x, jnp.nan), a)

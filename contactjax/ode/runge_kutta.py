@@ -56,21 +56,16 @@ def combine(y: PyTree, h: Array, coeffs: Sequence[float], ks: Sequence[PyTree]) 
 
 
 def rk_stages(fn: VectorField, t: Array, y: PyTree, f0: PyTree, h: Array,
-              tab: ButcherTableau, n_stages: int | None = None,
-              inputs: list[PyTree] | None = None) -> list[PyTree]:
+              tab: ButcherTableau, n_stages: int | None = None) -> list[PyTree]:
     """Stage derivatives k_1..k_s of one step from (t, y) with signed step h; k_1 = f0.
 
     For an FSAL tableau the last stage is f at the propagated solution y1 (which is the last
     stage's input), so it is returned as the next step's k_1. n_stages: compute only the first
-    n_stages (default all). inputs: a list that receives the stage inputs y_1 = y, y_2, ...
+    n_stages (default all).
     """
     ks = [f0]
-    if inputs is not None:
-        inputs.append(y)
     for i in range(1, len(tab.c) if n_stages is None else n_stages):
         yi = combine(y, h, tab.a[i], ks)
-        if inputs is not None:
-            inputs.append(yi)
         ks.append(fn(yi, t + tab.c[i] * h))
     return ks
 
