@@ -101,3 +101,13 @@ def test_bad_inputs_raise(kwargs, exc, match):
 def test_bad_controls_raise():
     with pytest.raises(ValueError, match="leading axis of len"):
         odeint_controls(lambda y, t, u: -y + u, jnp.zeros(2), TS, jnp.zeros((5, 2)))
+
+
+def test_dense_output_needs_dormand_prince():
+    """Another pair may only be used for landing solves (backsolve's backward pass)."""
+    from contactjax.ode._loop import Options, integrate
+    from contactjax.ode.runge_kutta import BOSH3
+
+    opts = Options(rtol=1e-5, atol=1e-6, max_steps=16, tableau=BOSH3)
+    with pytest.raises(ValueError, match="dense output"):
+        integrate(lambda y, t, seg, a: -y, jnp.ones(2), jnp.asarray(TS), (), opts)
