@@ -318,7 +318,7 @@ class DataConfig:
 class ODEConfig:
     """The latent ODE solver (contactjax.ode)."""
 
-    method: Literal["dopri5", "rk4"] = "dopri5"
+    method: Literal["dopri5", "bosh3", "rk4"] = "dopri5"
     adjoint: Literal["backsolve", "checkpoint", "direct"] = "checkpoint"
     rtol: float = 1e-4
     atol: float = 1e-5
@@ -329,7 +329,7 @@ class ODEConfig:
 
     def __post_init__(self):
         o = "ODEConfig"
-        _check_choice(o, "method", self.method, {"dopri5", "rk4"})
+        _check_choice(o, "method", self.method, {"dopri5", "bosh3", "rk4"})
         _check_choice(o, "adjoint", self.adjoint, {"backsolve", "checkpoint", "direct"})
         _check_range(o, "rtol", self.rtol, 0.0, 1.0, lo_open=True)
         _check_range(o, "atol", self.atol, 0.0, 1.0, lo_open=True)

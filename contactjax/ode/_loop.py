@@ -113,7 +113,7 @@ class Options(NamedTuple):
     controller: PIController = PIController()  # noqa: B008 - immutable NamedTuple
     land: bool = False  # step exactly onto every save time (else: dense output)
     reset: bool = False  # re-evaluate f after landing (the state or vector field jumps there)
-    # an embedded FSAL pair; dense output and the checkpoint record need DOPRI5
+    # an embedded FSAL pair; dense output (land=False with save) needs DOPRI5
     tableau: ButcherTableau = DOPRI5
 
 
@@ -145,9 +145,9 @@ def integrate(vf: VF, y0: PyTree, ts: Array, args: Any, opts: Options, *,
       (Solution, final state y, Record or None).
     """
     tab = opts.tableau
-    if tab != DOPRI5 and ((save and not opts.land) or record):
-        raise ValueError("integrate: dense output and the checkpoint record need the "
-                         "Dormand–Prince tableau")
+    if tab != DOPRI5 and not opts.land and (save or record):
+        raise ValueError("integrate: dense output needs the Dormand–Prince tableau (land on "
+                         "every save time with another pair)")
     if tab.b_err is None or not tab.fsal:
         raise ValueError("integrate: the tableau must be an embedded FSAL pair")
     n = ts.shape[0]

@@ -70,7 +70,7 @@ def solve_direct(vf: VF, y0: PyTree, ts: jax.Array, args: Any, opts: Options) ->
 def solve_checkpoint(vf: VF, y0: PyTree, ts: jax.Array, args: Any, opts: Options) -> Solution:
     """Forward while_loop; backward through stored accepted steps (ACA)."""
     diff, other, treedef = partition(args)
-    tab = DOPRI5
+    tab = opts.tableau
 
     def vf_parts(y, t, seg, d):
         return vf(y, t, seg, combine_parts(d, other, treedef))
@@ -92,9 +92,11 @@ def solve_checkpoint(vf: VF, y0: PyTree, ts: jax.Array, args: Any, opts: Options
         dtype = rec.h.dtype
 
         def save_weights(k):
-            """Masks and dense weights of the save times interpolated in accepted step k."""
+            """Masks and dense weights of the save times interpolated in accepted step k (in
+            land mode the save times are step ends: the weights are b)."""
             m = ((rec.save_step == k) & (k >= 0)).astype(dtype)  # [N]
-            return m, dense_weights(rec.save_theta) * m[:, None]  # [N, 7]
+            w = jnp.asarray(tab.b, dtype)[None] if opts.land else dense_weights(rec.save_theta)
+            return m, w * m[:, None]  # [N, s]
 
         def cot_last_stage(k):
             """h_k Σ_i w_7(θ_i) ȳ_i: the cotangent of step k's FSAL stage k_7 = f(y_{k+1})."""

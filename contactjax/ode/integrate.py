@@ -4,6 +4,10 @@ Methods:
 - "dopri5": adaptive Dormand–Prince 5(4) (Dormand & Prince 1980) with FSAL, the embedded error
   estimate, the mixed rtol/atol RMS norm, a PI step-size controller (Gustafsson 1991; HNW), Hairer's
   initial step (HNW I, §II.4) and Dormand–Prince dense output to the save times (HNW I, §II.6).
+- "bosh3": adaptive Bogacki–Shampine 3(2) (1989), FSAL, the same error norm and controller, for
+  solves that land on every save time (`solve_controls`, `solve(..., dense=False)`; it has no
+  dense output here). Half the sequential evaluations per step of "dopri5": the cheaper choice
+  when the landings, not accuracy, bound the steps (dense save times, one control per frame).
 - "rk4": classic fixed-step Runge–Kutta (Kutta 1901) with `rk4_substeps` equal steps per save
   interval: cheap and fully predictable (MPC); no error control.
 
@@ -52,9 +56,10 @@ __all__ = [
     "solve", "solve_controls", "config_kwargs",
 ]
 
-METHODS = ("dopri5", "rk4")
+METHODS = ("dopri5", "bosh3", "rk4")
 ADJOINTS = ("checkpoint", "backsolve", "direct")
-BACKSOLVE_METHODS = {"dopri5": DOPRI5, "bosh3": BOSH3}
+PAIRS = {"dopri5": DOPRI5, "bosh3": BOSH3}  # the adaptive methods' embedded pairs
+BACKSOLVE_METHODS = tuple(PAIRS)
 DEFAULT_CONTROLLER = PIController()
 PRECISIONS = (None, "default", "high", "highest", "bfloat16", "tensorfloat32", "float32")
 
@@ -95,7 +100,7 @@ def _prepare(func: Callable, y0: PyTree, ts: ArrayLike, args: tuple, *, method: 
     if adjoint not in ADJOINTS:
         raise ValueError(f"adjoint must be one of {ADJOINTS}, got {adjoint!r}")
     if backsolve_method not in BACKSOLVE_METHODS:
-        raise ValueError(f"backsolve_method must be one of {tuple(BACKSOLVE_METHODS)}, got "
+        raise ValueError(f"backsolve_method must be one of {BACKSOLVE_METHODS}, got "
                          f"{backsolve_method!r}")
     if precision not in PRECISIONS:
         raise ValueError(f"precision must be one of {PRECISIONS}, got {precision!r}")
@@ -185,10 +190,9 @@ def _run(vf: Callable, y0: PyTree, ts: Array, args: Any, *, method: str, adjoint
     if method == "rk4":
         return _solve_rk4(vf, y0, ts, args, rk4_substeps, checkpoint=adjoint == "checkpoint")
     opts = Options(rtol=float(rtol), atol=float(atol), max_steps=int(max_steps),
-                   controller=controller, land=land, reset=reset)
+                   controller=controller, land=land, reset=reset, tableau=PAIRS[method])
     if adjoint == "backsolve":
-        return solve_backsolve(vf, y0, ts, args, opts,
-                               back_tableau=BACKSOLVE_METHODS[backsolve_method])
+        return solve_backsolve(vf, y0, ts, args, opts, back_tableau=PAIRS[backsolve_method])
     impl = {"checkpoint": solve_checkpoint, "direct": solve_direct}[adjoint]
     return impl(vf, y0, ts, args, opts)
 
@@ -260,7 +264,8 @@ def solve(func: Callable, y0: PyTree, ts: ArrayLike, *args: Any, method: str = "
       ts: [N] strictly monotone save times (increasing or decreasing), N >= 2.
       *args: extra arguments of func (parameters, controls); gradients flow to their inexact
         leaves in every adjoint mode.
-      method: "dopri5" (adaptive) or "rk4" (fixed step, rk4_substeps per save interval).
+      method: "dopri5" (adaptive), "bosh3" (adaptive, dense=False only) or "rk4" (fixed step,
+        rk4_substeps per save interval).
       rtol, atol: the mixed tolerance sc = atol + rtol * max(|y0|, |y1|), static floats > 0.
       max_steps: bound on attempted steps (accepted + rejected), also the checkpoint buffer size.
       adjoint: "checkpoint" | "backsolve" | "direct" (contactjax.ode.adjoint explains each).
@@ -282,6 +287,9 @@ def solve(func: Callable, y0: PyTree, ts: ArrayLike, *args: Any, method: str = "
       ValueError / TypeError: non-monotone or non-1-D ts, rtol/atol <= 0, max_steps < 1, unknown
         method/adjoint/precision, non-floating y0, func output not matching y0.
     """
+    if method == "bosh3" and dense:
+        raise ValueError("method='bosh3' has no dense output: pass dense=False (land on every "
+                         "save time) or use method='dopri5'")
     y0, ts = _prepare(func, y0, ts, args, method=method, adjoint=adjoint, rtol=rtol, atol=atol,
                       max_steps=max_steps, rk4_substeps=rk4_substeps, precision=precision,
                       backsolve_method=backsolve_method)

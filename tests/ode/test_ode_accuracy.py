@@ -10,7 +10,7 @@ from jax import enable_x64
 
 from contactjax.ode import odeint, solve
 from contactjax.ode.dopri5 import DOPRI5, dense_weights
-from contactjax.ode.runge_kutta import rk_step
+from contactjax.ode.runge_kutta import BOSH3, rk_step
 
 TIGHT = dict(rtol=1e-10, atol=1e-12, max_steps=20000)
 
@@ -132,6 +132,35 @@ def test_dopri5_convergence_orders_fixed_step():
         e4 = [_fixed_step_error(fourth, h) for h in hs]
     assert np.all(np.abs(_orders(e5, hs) - 5) < 0.3), _orders(e5, hs)
     assert np.all(np.abs(_orders(e4, hs) - 4) < 0.3), _orders(e4, hs)
+
+
+def test_bosh3_convergence_orders_fixed_step():
+    """Global order 3 of the Bogacki–Shampine solution, 2 of its embedded one."""
+    hs = np.array([0.1, 0.05, 0.025])
+    with enable_x64():
+        step3 = jax.jit(lambda y, t, h: rk_step(lambda y, t: jnp.stack([y[1], -y[0]]), t, y,
+                                                jnp.stack([y[1], -y[0]]), h, BOSH3))
+        e3 = [_fixed_step_error(lambda f, t, y, h: step3(y, t, h)[0], h) for h in hs]
+        e2 = [_fixed_step_error(lambda f, t, y, h: (lambda r: r[0] - r[1])(step3(y, t, h)), h)
+              for h in hs]
+    assert np.all(np.abs(_orders(e3, hs) - 3) < 0.3), _orders(e3, hs)
+    assert np.all(np.abs(_orders(e2, hs) - 2) < 0.3), _orders(e2, hs)
+
+
+def test_bosh3_adaptive_against_scipy_and_tolerance():
+    """method='bosh3' lands on every save time and meets its tolerance on Van der Pol; it needs
+    more steps than dopri5 at the same tolerance (3rd vs 5th order)."""
+    ts = np.linspace(0.0, 10.0, 11)
+    ref = scipy.integrate.solve_ivp(lambda t, y: _vdp(y, t, 1.0, xp=np), (0, 10), [2.0, 0.0],
+                                    method="DOP853", t_eval=ts, rtol=1e-13, atol=1e-13)
+    with enable_x64():
+        kw = dict(rtol=1e-8, atol=1e-8, max_steps=20000, dense=False)
+        sol = solve(_vdp, jnp.array([2.0, 0.0]), ts, 1.0, method="bosh3", **kw)
+        sol5 = solve(_vdp, jnp.array([2.0, 0.0]), ts, 1.0, method="dopri5", **kw)
+    assert int(sol.status) == 0
+    np.testing.assert_allclose(sol.ys, ref.y.T, atol=1e-6)
+    assert int(sol.stats.num_steps) > 2 * int(sol5.stats.num_steps)
+    assert int(sol.stats.num_fevals) == 2 + 3 * int(sol.stats.num_steps)  # f0, h0 probe
 
 
 def test_dense_output_local_order():

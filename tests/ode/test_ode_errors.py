@@ -85,6 +85,7 @@ def test_traced_non_monotone_ts_gives_status():
     (dict(precision="fast"), ValueError, "precision must be one of"),
     (dict(adjoint="backsolve", backsolve_method="rk4"), ValueError,
      "backsolve_method must be one of"),
+    (dict(method="bosh3"), ValueError, "no dense output"),
     (dict(y0=jnp.array([1, 2])), TypeError, "floating point"),
     (dict(y0={}), ValueError, "at least one array leaf"),
     (dict(func=lambda y, t: {"a": y}), ValueError, "structure of y0"),

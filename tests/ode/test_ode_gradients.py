@@ -18,6 +18,9 @@ ALL = [*MODES, "backsolve-bosh3", "rk4"]
 def _kw(mode):
     if mode == "rk4":
         return dict(method="rk4", rk4_substeps=64)
+    if mode.startswith("bosh3-"):  # the Bogacki–Shampine forward (landing) in each mode
+        return dict(method="bosh3", adjoint=mode.removeprefix("bosh3-"), rtol=1e-9, atol=1e-9,
+                    max_steps=4000)
     if mode == "backsolve-bosh3":  # 3rd order: smaller steps at a given tolerance
         return dict(adjoint="backsolve", backsolve_method="bosh3", rtol=1e-9, atol=1e-9,
                     max_steps=4000)
@@ -101,7 +104,7 @@ def _fc(y, t, u, k):
     return -k * y * jnp.abs(y) + u + 0.2 * jnp.cos(3 * t)
 
 
-@pytest.mark.parametrize("mode", ALL)
+@pytest.mark.parametrize("mode", [*ALL, *(f"bosh3-{m}" for m in MODES)])
 def test_control_gradients(mode):
     """Gradients w.r.t. piecewise-constant controls, y0 and args; u jumps at every ts[i]."""
     with enable_x64():
