@@ -167,6 +167,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     p.add_argument("--sweep-batching", choices=("loop", "vmap", "both"), default="loop",
                    help="a sweep's runs called one after another (the trainer's default on one "
                         "device) or vmapped into one program")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="PATH=VALUE",
+                   help="set a config field (repeatable), e.g. --set ode.method=bosh3")
     p.add_argument("--fuse", choices=("auto", "yes", "no"), default="auto",
                    help="steps of a call in one lax.scan (auto: on accelerators only)")
     args = p.parse_args(argv)
@@ -174,7 +176,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
 
     if args.device != "auto":
         jax.config.update("jax_platforms", args.device if args.device == "cpu" else "cuda")
-    from contactjax.config import preset
+    from contactjax.config import preset, with_overrides
 
     size = C.resolve_size(args.size)
     dflt = DEFAULTS[size]
@@ -195,6 +197,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         cfg = cfg.replace(model=dataclasses.replace(cfg.model, recon_every=args.recon_every))
     if args.hw is not None:
         cfg = cfg.replace(render=dataclasses.replace(cfg.render, width=args.hw, height=args.hw))
+    if args.overrides:
+        cfg = with_overrides(cfg, args.overrides)
     spc = args.steps_per_call or dflt["steps_per_call"]
     repeats = args.repeats or dflt["repeats"]
     sweep_runs = dflt["sweep_runs"] if args.sweep_runs is None else args.sweep_runs
@@ -215,7 +219,9 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                         "synthetic pool with the preset's shapes; step_ms = median call / "
                         "steps_per_call; train_min = trace + compile + steps x step time",
                         "ode_steps grows as the latent dynamics are learnt: a trained model's "
-                        "steps are slower than these (fresh-init) ones"])
+                        "steps are slower than these (fresh-init) ones",
+                        *([f"config overrides: {' '.join(args.overrides)}"]
+                          if args.overrides else [])])
 
 
 if __name__ == "__main__":
