@@ -43,23 +43,15 @@ def test_row_sums_and_order(tab):
         assert any(abs(v - e) > 1e-3 for v, e, o in _conditions(b, a, c) if o == tab.order + 1)
 
 
-def test_bosh3_embedded_pair_is_second_order_and_fsal():
-    a, c = _matrix(BOSH3)
-    b_hat = np.array(BOSH3.b) - np.array(BOSH3.b_err)
+@pytest.mark.parametrize("tab", [DOPRI5, BOSH3], ids=["dopri5", "bosh3"])
+def test_embedded_solution_is_exactly_one_order_lower_and_fsal(tab):
+    a, c = _matrix(tab)
+    b_hat = np.array(tab.b) - np.array(tab.b_err)
     conds = _conditions(b_hat, a, c)
-    assert all(abs(v - e) < 1e-14 for v, e, o in conds if o <= 2)
-    assert any(abs(v - e) > 1e-6 for v, e, o in conds if o == 3)
-    np.testing.assert_allclose(a[-1], BOSH3.b, atol=0)
-
-
-def test_embedded_solution_is_exactly_fourth_order():
-    a, c = _matrix(DOPRI5)
-    b_hat = np.array(DOPRI5.b) - np.array(DOPRI5.b_err)
-    conds = _conditions(b_hat, a, c)
-    assert all(abs(v - e) < 1e-14 for v, e, o in conds if o <= 4)
-    assert any(abs(v - e) > 1e-6 for v, e, o in conds if o == 5)
+    assert all(abs(v - e) < 1e-14 for v, e, o in conds if o <= tab.order - 1)
+    assert any(abs(v - e) > 1e-6 for v, e, o in conds if o == tab.order)
     # FSAL: the last stage is evaluated at the propagated solution.
-    np.testing.assert_allclose(a[-1], DOPRI5.b, atol=0)
+    np.testing.assert_allclose(a[-1], tab.b, atol=0)
 
 
 @pytest.mark.parametrize("theta", [0.1, 0.37, 0.5, 0.8, 1.0])
