@@ -1,4 +1,4 @@
-"""contactjax.ode: adaptive Dormand–Prince 5(4) and RK4 with three gradient modes.
+"""contactjax.ode: adaptive Dormand–Prince 5(4) and Bogacki–Shampine 3(2), RK4, three adjoints.
 
 See contactjax/ode/README.md for the measured accuracy, speed and memory of each mode.
 """
