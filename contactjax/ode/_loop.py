@@ -195,7 +195,7 @@ def integrate(vf: VF, y0: PyTree, ts: Array, args: Any, opts: Options, *,
     # error estimate, and f after the landing (jumped state, next interval) for the next step.
     # Both depend on y1 alone (b_s = 0), so they run as one batched evaluation: a step has 6
     # sequential evaluations instead of 7 (the GPU cost of a small f is its launches).
-    pair_last = opts.land and opts.reset and tab.fsal
+    pair_last = opts.land and opts.reset  # every pair here is FSAL (checked above)
 
     def attempt(s: _State) -> _State:
         target = ts[s.next_i] if opts.land else t_end
