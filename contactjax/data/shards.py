@@ -15,7 +15,6 @@ from __future__ import annotations
 import hashlib
 import io
 import json
-import os
 import zipfile
 from collections.abc import Iterator, Mapping
 from pathlib import Path
@@ -24,9 +23,9 @@ from typing import Any
 import jax
 import numpy as np
 
+from contactjax._files import atomic_open, atomic_write_bytes
 from contactjax.config import Config, DataConfig, to_dict
 from contactjax.data.windows import RGB_SCALE, Batch, Pool, all_windows, frame_offsets, start_range
-from contactjax.nn.serialize import fsync_dir
 
 FORMAT = "contactjax-shards"
 FORMAT_VERSION = 1
@@ -109,18 +108,6 @@ def _diff(a: Any, b: Any, prefix: str = "") -> list[str]:
 # ---------------------------------------------------------------------------- atomic files
 
 
-def atomic_write_bytes(path: Path, payload: bytes) -> None:
-    """Writes `payload` to `path` via a temporary file, fsync and rename (POSIX-atomic)."""
-    path = Path(path)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    with open(tmp, "wb") as f:
-        f.write(payload)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
-    fsync_dir(path.parent)
-
-
 def shard_name(split: str, index: int) -> str:
     return f"{split}_{index:05d}.npz"
 
@@ -180,18 +167,10 @@ def write_shard(path: Path, record: Mapping[str, np.ndarray]) -> dict[str, Any]:
     """
     _check_fields(record)
     path = Path(path)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    try:
-        with open(tmp, "wb") as f:
-            _write_npz(f, record)
-            f.flush()
-            os.fsync(f.fileno())
-        digest, nbytes = _sha256_file(tmp)
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
-    fsync_dir(path.parent)
+    with atomic_open(path) as f:
+        _write_npz(f, record)
+        f.flush()
+        digest, nbytes = _sha256_file(Path(f.name))
     return {"file": path.name, "bytes": nbytes, "sha256": digest,
             "n_traj": int(np.asarray(record["status"]).shape[0])}
 

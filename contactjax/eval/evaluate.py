@@ -694,7 +694,7 @@ def _result_key(run: LoadedRun, ecfg: EvalConfig) -> dict[str, Any]:
 
 def _save_run_result(out: Path, run: LoadedRun, ecfg: EvalConfig, res: dict[str, Any]) -> None:
     """Writes one run's result (atomically) so an interrupted evaluation loses nothing."""
-    from contactjax.data.shards import atomic_write_bytes
+    from contactjax._files import atomic_write_bytes
 
     js, npz = _result_paths(out, run)
     js.parent.mkdir(parents=True, exist_ok=True)

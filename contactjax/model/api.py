@@ -42,6 +42,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from contactjax import ode
+from contactjax._files import atomic_write_text
 from contactjax._types import Array, ArrayLike, PRNGKey, PyTree
 from contactjax.config import Config
 from contactjax.model import model as _m
@@ -136,7 +137,7 @@ def save(model: Model, run_dir: str | Path, config: Config) -> Path:
                          f"{ModelSpec.from_config(config)} but model.spec={model.spec}")
     run_dir = Path(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
-    (run_dir / CONFIG_FILE).write_text(config.to_json())
+    atomic_write_text(run_dir / CONFIG_FILE, config.to_json())
     return serialize.save(run_dir / CHECKPOINT_FILE,
                           {"params": jax.tree_util.tree_map(np.asarray, model.params)},
                           {"model_kind": config.model.kind})

@@ -27,13 +27,13 @@ import json
 import os
 import struct
 import sys
-import uuid
 from pathlib import Path
 from typing import Any, BinaryIO
 
 import jax
 import numpy as np
 
+from contactjax._files import atomic_open
 from contactjax._types import PyTree
 
 MAGIC = b"CJXTREE\0"
@@ -110,18 +110,6 @@ def _write_all(f: BinaryIO, chunks: list[bytes]) -> None:
         f.write(c)
 
 
-def fsync_dir(directory: Path) -> None:
-    """fsyncs a directory, so a rename inside it survives a crash (no-op where unsupported)."""
-    try:
-        fd = os.open(directory, os.O_RDONLY)
-    except OSError:  # pragma: no cover - platforms without directory handles
-        return
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
-
-
 def save(path: str | os.PathLike, tree: PyTree, metadata: dict[str, Any] | None = None) -> Path:
     """Atomically writes `tree` (any pytree of arrays / numbers) and JSON `metadata` to `path`.
 
@@ -137,17 +125,8 @@ def save(path: str | os.PathLike, tree: PyTree, metadata: dict[str, Any] | None 
         raise TypeError(f"save: metadata must be a dict, got {type(metadata).__name__}")
     chunks = _encode(tree, metadata)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}-{uuid.uuid4().hex[:8]}")
-    try:
-        with open(tmp, "wb") as f:
-            _write_all(f, chunks)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
-    fsync_dir(path.parent)
+    with atomic_open(path) as f:
+        _write_all(f, chunks)
     return path
 
 

@@ -25,6 +25,7 @@ from typing import Any
 import jax
 import numpy as np
 
+from contactjax._files import atomic_write_text
 from contactjax._types import PyTree
 from contactjax.config import Config
 from contactjax.nn import serialize
@@ -77,7 +78,7 @@ def write_config(run_dir: str | Path, config: Config) -> Path:
     run_dir = Path(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
     path = run_dir / CONFIG_FILE
-    path.write_text(config.to_json())
+    atomic_write_text(path, config.to_json())
     return path
 
 

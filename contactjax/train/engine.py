@@ -34,6 +34,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from contactjax import parallel
+from contactjax._files import atomic_write_text
 from contactjax._types import Array, PRNGKey, PyTree
 
 # ---------------------------------------------------------------------------- pytrees
@@ -371,7 +372,7 @@ class MetricsLog:
             return
         keep = [ln for ln in self.path.read_text().splitlines()
                 if ln.strip() and json.loads(ln).get("step", 0) <= step]
-        self.path.write_text("".join(ln + "\n" for ln in keep))
+        atomic_write_text(self.path, "".join(ln + "\n" for ln in keep))
 
     def write(self, record: dict[str, Any]) -> None:
         if not parallel.is_primary():  # one writer in a multi-host run
