@@ -11,12 +11,14 @@ the last of the terms' convergence steps, when every reconstruction and dynamics
 (the total and the contact term are left out of it: a contact classifier that over-fits raises
 both while the model still improves).
 
-Wall time is the trainer's own clock, stitched over resumed segments: each process logs
-`wall_s` from the start of its training loop (evaluations included) and a "compiled" event;
-the time of step s is the sum of the earlier segments' last `wall_s` and compile times plus this
-segment's compile time and `wall_s` (linearly interpolated between train records). Simulating
-the data pool before training is not in the log and not counted. Runs of one sweep share their
-program, so each run's clock is the sweep's.
+Wall time is the trainer's own clock, stitched over resumed segments: each process logs the
+seconds it spent making its data (a "data" event: simulating and rendering the pool, or reading
+it from disk), its compile time (a "compiled" event) and `wall_s` from the start of its training
+loop (evaluations included). The time of step s is the sum of the earlier segments' data,
+compile and last `wall_s` times plus this segment's data and compile times and `wall_s`
+(linearly interpolated between train records). Start-up outside these (imports, the device's
+initialisation) is not counted. Runs of one sweep share their program, so each run's clock is
+the sweep's.
 """
 
 from __future__ import annotations
@@ -46,15 +48,19 @@ def wall_clock(records: Sequence[dict[str, Any]]) -> tuple[np.ndarray, np.ndarra
     """
     steps, secs = [], []
     offset = 0.0  # finished segments' time
-    seg_compile, seg_last = 0.0, 0.0
+    seg_start, seg_last = 0.0, 0.0  # this segment's data + compile time, its loop time
+    data_s = 0.0  # a "data" event comes before its segment's "compiled" event
     for r in records:
-        if r.get("kind") == "event" and r.get("event") == "compiled":
-            offset += seg_compile + seg_last  # a new process starts a new segment
-            seg_compile, seg_last = float(r.get("compile_s", 0.0)), 0.0
+        if r.get("kind") == "event" and r.get("event") == "data":
+            data_s += float(r.get("data_s", 0.0))
+        elif r.get("kind") == "event" and r.get("event") == "compiled":
+            offset += seg_start + seg_last  # a new process starts a new segment
+            seg_start, seg_last = data_s + float(r.get("compile_s", 0.0)), 0.0
+            data_s = 0.0
         elif r.get("kind") == "train" and "wall_s" in r:
             seg_last = float(r["wall_s"])
             steps.append(int(r["step"]))
-            secs.append(offset + seg_compile + seg_last)
+            secs.append(offset + seg_start + seg_last)
     return np.asarray(steps, np.int64), np.asarray(secs, np.float64)
 
 

@@ -13,6 +13,7 @@ does from that step (bitwise on CPU).
 from __future__ import annotations
 
 import dataclasses
+import time
 from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 from typing import Any
@@ -124,7 +125,8 @@ def train_task(task: Task, configs: Sequence[Config], run_dirs: Sequence[str | P
                resume: bool = True, progress: bool = True,
                callback: Callable[[dict[str, Any]], None] | None = None,
                stop: StopFlag | None = None, fuse: bool | None = None, mesh: Any = None,
-               sweep_vmap: bool | None = None) -> tuple[TrainState, list[RunResult]]:
+               sweep_vmap: bool | None = None, data_s: float | None = None
+               ) -> tuple[TrainState, list[RunResult]]:
     """Trains `task` for each config (one run, or a sweep in one program), resuming where
     possible.
 
@@ -140,6 +142,8 @@ def train_task(task: Task, configs: Sequence[Config], run_dirs: Sequence[str | P
       resume: continue from existing checkpoints (else an existing checkpoint is an error).
       progress: tqdm bar.
       callback, stop, fuse, mesh, sweep_vmap: see engine.fit (mesh default: all devices).
+      data_s: seconds this process spent making the data (simulating or reading it), logged
+        as a "data" event so `contactjax.train.curves` counts it in the wall time.
 
     Returns:
       (final state, one RunResult per run).
@@ -169,11 +173,15 @@ def train_task(task: Task, configs: Sequence[Config], run_dirs: Sequence[str | P
         for d in run_dirs:
             engine.MetricsLog(d / ckpt.METRICS_FILE).truncate_after(start)
     else:
-        state = fresh_state(task, optimizer, configs, sweep)
+        state, start = fresh_state(task, optimizer, configs, sweep), 0
         for d in run_dirs:
             (d / ckpt.METRICS_FILE).unlink(missing_ok=True)
     for d, c in zip(run_dirs, configs, strict=True):
         ckpt.write_config(d, c)
+        if data_s is not None:
+            engine.MetricsLog(d / ckpt.METRICS_FILE).write(
+                {"kind": "event", "step": start, "event": "data",
+                 "data_s": float(data_s)})
     by_dir = {d: c for d, c in zip(run_dirs, configs, strict=True)}
 
     def save(run_dir: Path, host_state: TrainState) -> None:
@@ -374,6 +382,8 @@ def _train_runs(configs, dirs, *, pools, data_dir, stream, resume, progress, sto
         raise ValueError("stream=True needs data_dir (a dataset on disk)")
     if pools is not None and data_dir is not None:
         raise ValueError("pools and data_dir: give one data source, not both")
+    t0 = time.perf_counter()
+    made = pools is None  # time only data made here, not pools the caller passed in
     if stream:
         from contactjax.data.shards import open_dataset
 
@@ -384,12 +394,15 @@ def _train_runs(configs, dirs, *, pools, data_dir, stream, resume, progress, sto
             pools = load_pools(data_dir, config) if data_dir is not None else make_pools(config)
         train_pool, eval_pool = pools
         source = None
+    if made:
+        jax.block_until_ready((train_pool, eval_pool))
+    data_s = time.perf_counter() - t0 if made else None
     task = model_task(config, streamed=stream)
     traj, t0 = eval_indices(eval_pool, config)
     eval_data = (eval_pool, jnp.asarray(traj), jnp.asarray(t0))
     state, results = train_task(task, configs, dirs, data=train_pool, eval_data=eval_data,
                                 stream=source, sweep=sweep, resume=resume, progress=progress,
-                                stop=stop)
+                                stop=stop, data_s=data_s)
     if not sweep:
         raise_if_diverged(results)
     host = engine.to_host(state.params)

@@ -88,3 +88,12 @@ def test_run_convergence_errors(tmp_path):
     (tmp_path / "metrics.jsonl").write_text(json.dumps(_records()[1]) + "\n")
     with pytest.raises(ValueError, match="no eval records"):
         cv.run_convergence(tmp_path)
+
+
+def test_wall_clock_counts_data_time_of_each_segment():
+    recs = _records()
+    recs.insert(0, {"kind": "event", "step": 0, "event": "data", "data_s": 30.0})
+    recs.insert(4, {"kind": "event", "step": 200, "event": "data", "data_s": 2.0})
+    steps, secs = cv.wall_clock(recs)
+    np.testing.assert_array_equal(steps, [100, 200, 300])
+    np.testing.assert_allclose(secs, [30.0 + 10.0 + 4.0, 48.0, 48.0 + 2.0 + 5.0 + 3.0])

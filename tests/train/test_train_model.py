@@ -11,6 +11,8 @@ from _train_helpers import tiny_model_config, tiny_pools
 
 from contactjax.model.losses import TERM_NAMES
 from contactjax.train import checkpoint as ckpt
+from contactjax.train import trainer
+from contactjax.train.curves import wall_clock
 from contactjax.train.engine import read_metrics
 from contactjax.train.trainer import AUX_NAMES, eval_indices, model_task, train
 
@@ -23,7 +25,10 @@ def trained(tmp_path_factory):
     cfg = cfg.replace(model=dataclasses.replace(cfg.model, rollout_scale="variance"))
     pools = tuple(jax.device_put(p) for p in tiny_pools(cfg))
     run_dir = tmp_path_factory.mktemp("model_run")
-    result = train(cfg, run_dir, pools=pools, progress=False)
+    # No pools argument, so the trainer makes (here: is handed) and times its own data.
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(trainer, "make_pools", lambda config: pools)
+        result = train(cfg, run_dir, progress=False)
     return cfg, pools, run_dir, result
 
 
@@ -61,6 +66,13 @@ def test_run_dir_layout_and_metrics(trained):
     evals = read_metrics(run_dir / "metrics.jsonl", "eval")
     assert [x["step"] for x in evals] == [40, 80]
     assert all(np.isfinite(x[k]) for x in evals for k in TERM_NAMES)
+    # the data and compile times come first and count in the run's wall clock
+    events = read_metrics(run_dir / "metrics.jsonl", "event")
+    assert [e["event"] for e in events[:2]] == ["data", "compiled"]
+    assert events[0]["step"] == 0 and events[0]["data_s"] >= 0.0
+    _, secs = wall_clock(read_metrics(run_dir / "metrics.jsonl", None))
+    assert secs[0] == pytest.approx(events[0]["data_s"] + events[1]["compile_s"]
+                                    + train_recs[0]["wall_s"])
 
 
 def test_brief_evaluation_matches_the_public_api(trained):
