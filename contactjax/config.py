@@ -572,9 +572,9 @@ def _quick() -> Config:
 def _paper() -> Config:
     # Sized for the 30-minute goal on one GPU from measured step times (benchmarks/RESULTS.md):
     # decoding all 41 window times costs ~4x the flops of every 8th (the decoder is ~8x the
-    # encoder per time); the residual step at recon_every=8 was 96.5 ms (H200) before its
-    # vector field became one stacked MLP (at the experiment's shapes that cut it from 57 to
-    # 23.7 ms, H100), so 16000 steps project to ~17-27 min. Convergence is not yet measured.
+    # encoder per time). The residual model trains at 64.0 ms per step on an H100 (its first
+    # 7000 steps: 8.5 min with compile and evaluations), so 16000 steps project to ~19 min.
+    # mask_e and flow_e were still improving at step 7000; convergence is not yet measured.
     return Config(
         data=DataConfig(n_traj=4096, n_frames=100, K=3, H=40, batch_size=256, shard_traj=256),
         render=RenderConfig(width=64, height=64, chunk=8192),
