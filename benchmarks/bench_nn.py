@@ -21,6 +21,7 @@ its 95% t interval [ratio_lo, ratio_hi], the noise the comparison has to beat.
 
 from __future__ import annotations
 
+import re
 import sys
 import warnings
 from pathlib import Path
@@ -156,6 +157,30 @@ def _cost(compiled: Any) -> dict[str, float]:
     return dict(ca or {})
 
 
+# Entry-computation instructions that launch no kernel.
+_NO_KERNEL = {"parameter", "constant", "bitcast", "tuple", "get-tuple-element"}
+
+
+def _kernels(compiled: Any) -> float:
+    """Instructions of the compiled step's entry computation that run as kernels (fusions,
+    library calls such as convolutions, copies ...): about the kernel launches of one step.
+    NaN where the backend gives no HLO text."""
+    try:
+        lines = compiled.as_text().splitlines()
+    except Exception:  # noqa: BLE001 - not every backend implements it
+        return float("nan")
+    start = next((i for i, ln in enumerate(lines) if ln.startswith("ENTRY")), None)
+    if start is None:
+        return float("nan")
+    n = 0
+    for ln in lines[start + 1:]:
+        if ln.startswith("}"):
+            break
+        m = re.search(r" = .*? ([a-z][\w\-]*)\(", ln)
+        n += bool(m) and m.group(1) not in _NO_KERNEL
+    return float(n)
+
+
 def prepare(impl: str, build, norm: bool, batch: int) -> dict[str, Any]:
     """Builds and compiles one implementation's step; returns its runner and facts."""
     from contactjax.nn.layers import param_count
@@ -178,6 +203,7 @@ def prepare(impl: str, build, norm: bool, batch: int) -> dict[str, Any]:
             "params": n_params, "compile_s": compile_s, "run": run, "carry": carry,
             "gflop": cost.get("flops", float("nan")) / 1e9,
             "hlo_mb": cost.get("bytes accessed", float("nan")) / 1e6,
+            "kernels": _kernels(compiled),
             "medians": [], "mins": [], "n": 0}
 
 
@@ -198,6 +224,7 @@ def measure(prepared: list[dict[str, Any]], size: dict) -> list[dict[str, Any]]:
         rows.append({"impl": item["impl"], "norm": item["norm"], "batch": item["batch"],
                      "params": item["params"], "compile_s": item["compile_s"],
                      "gflop": item["gflop"], "hlo_mb": item["hlo_mb"],
+                     "kernels": item["kernels"],
                      "step_ms": 1e3 * med, "min_ms": 1e3 * min(item["mins"]), "n": item["n"],
                      # each round's median: their spread is the noise floor
                      "round_medians_ms": [1e3 * m for m in item["medians"]],
@@ -219,7 +246,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
              "donated; ratio = ours / flax+optax step time (< 1: ours faster), best round "
              "medians; ratio_rounds [ratio_lo, ratio_hi]: mean per-round ratio, 95% t interval; "
              "gflop / hlo_mb: "
-             "XLA's static cost estimate (flops, bytes accessed) of the compiled step"]
+             "XLA's static cost estimate (flops, bytes accessed) of the compiled step; "
+             "kernels: instructions of its entry computation that launch a kernel"]
     try:
         import flax
         import optax
@@ -246,7 +274,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                 ci = t_interval(per_round)
                 pair[0].update(ratio_rounds=ci.mean, ratio_lo=ci.lo, ratio_hi=ci.hi)
             rows.extend(pair)
-    cols = ["impl", "norm", "batch", "params", "gflop", "hlo_mb", "compile_s", "step_ms",
+    cols = ["impl", "norm", "batch", "params", "gflop", "hlo_mb", "kernels", "compile_s", "step_ms",
             "min_ms", "n", "samples_per_s", "ratio", "ratio_rounds", "ratio_lo", "ratio_hi",
             "final_loss"]
     return C.report("nn: autoencoder train step", rows, args.out, notes=notes, columns=cols)

@@ -288,6 +288,14 @@ def adamw(lr: ArrayLike = 1e-3, *, b1: ArrayLike = 0.9, b2: ArrayLike = 0.999,
         """One step. grads/params: same structure. Returns (params, state, UpdateInfo)."""
         hp = state.hparams
         grads, gnorm = clip_by_global_norm(grads, hp.clip_norm)
+        finite = jnp.isfinite(gnorm)
+        # A skipped step runs the same elementwise update with b1 = b2 = 1, g = 0 and a zero
+        # step for p, which returns m, v and p exactly. Selecting between the new and the old
+        # moments instead made XLA copy every donated moment leaf before updating it (one copy
+        # kernel each, the whole optimizer state re-read and re-written per step).
+        skip = ~finite if skip_nonfinite else jnp.zeros((), bool)
+        b1 = jnp.where(skip, 1.0, hp.b1)
+        b2 = jnp.where(skip, 1.0, hp.b2)
         t = (state.step + 1).astype(jnp.float32)
         lr_t = schedule(state.step, hp.lr)
         bc1 = 1.0 - hp.b1 ** t
@@ -296,29 +304,25 @@ def adamw(lr: ArrayLike = 1e-3, *, b1: ArrayLike = 0.9, b2: ArrayLike = 0.999,
         decay = _static_mask(mask_fn(params), treedef)
 
         def leaf(p, g, m, v, d):
-            m = hp.b1.astype(m.dtype) * m + (1.0 - hp.b1).astype(m.dtype) * g
-            v = hp.b2.astype(v.dtype) * v + (1.0 - hp.b2).astype(v.dtype) * jnp.square(g)
+            if skip_nonfinite:
+                g = jnp.where(skip, jnp.zeros_like(g), g)
+            m = b1.astype(m.dtype) * m + (1.0 - b1).astype(m.dtype) * g
+            v = b2.astype(v.dtype) * v + (1.0 - b2).astype(v.dtype) * jnp.square(g)
             u = (m / bc1) / (jnp.sqrt(v / bc2) + hp.eps)
             if d:
                 u = u + hp.weight_decay * p
-            return (p - (lr_t * u).astype(p.dtype)), m, v
+            return (p - jnp.where(skip, 0.0, lr_t * u).astype(p.dtype)), m, v
 
         flat = [treedef.flatten_up_to(x) for x in (params, grads, state.mu, state.nu)]
         out = [leaf(*args) for args in zip(*flat, decay, strict=True)]
         new_p, new_m, new_v = (treedef.unflatten([o[i] for o in out]) for i in range(3))
-        finite = jnp.isfinite(gnorm)
         if skip_nonfinite:
-            keep = lambda new, old: jax.tree_util.tree_map(
-                lambda a, b: jnp.where(finite, a, b), new, old)
-            new_p, new_m, new_v = (keep(new_p, params), keep(new_m, state.mu),
-                                   keep(new_v, state.nu))
             step = state.step + finite.astype(jnp.int32)
             n_skipped = state.n_skipped + (~finite).astype(jnp.int32)
         else:
             step, n_skipped = state.step + 1, state.n_skipped
-        skipped = ~finite if skip_nonfinite else jnp.zeros((), bool)
         new_state = AdamState(step=step, mu=new_m, nu=new_v, n_skipped=n_skipped, hparams=hp)
-        return new_p, new_state, UpdateInfo(grad_norm=gnorm, lr=lr_t, skipped=skipped)
+        return new_p, new_state, UpdateInfo(grad_norm=gnorm, lr=lr_t, skipped=skip)
 
     return Optimizer(init, update, defaults)
 

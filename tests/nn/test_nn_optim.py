@@ -149,19 +149,21 @@ def test_nonfinite_gradient_is_skipped_and_counted():
     params = {"w": jnp.ones((2, 2)), "b": jnp.zeros(2)}
     opt = O.adamw(0.1, clip_norm=1.0)
     update = jax.jit(opt.update)
-    s0 = opt.init(params)
     good = {"w": jnp.full((2, 2), 0.5), "b": jnp.ones(2)}
+    # from a state with non-zero moments, so "unchanged" is not just "still zero"
+    params, s0, _ = update({"w": jnp.full((2, 2), -0.3), "b": jnp.full(2, 0.2)},
+                           opt.init(params), params)
     for bad_value in (jnp.nan, jnp.inf):
         bad = {"w": jnp.ones((2, 2)).at[0, 1].set(bad_value), "b": jnp.ones(2)}
         p1, s1, info = update(bad, s0, params)
-        assert bool(info.skipped) and int(s1.n_skipped) == 1 and int(s1.step) == 0
+        assert bool(info.skipped) and int(s1.n_skipped) == 1 and int(s1.step) == 1
         for a, b in zip(jax.tree_util.tree_leaves((p1, s1.mu, s1.nu)),
                         jax.tree_util.tree_leaves((params, s0.mu, s0.nu)), strict=True):
             np.testing.assert_array_equal(a, b)
         p2, s2, _ = update(good, s1, p1)
         p_ref, s_ref, _ = update(good, s0, params)
         np.testing.assert_array_equal(p2["w"], p_ref["w"])
-        assert int(s2.step) == 1 and int(s2.n_skipped) == 1
+        assert int(s2.step) == 2 and int(s2.n_skipped) == 1
     unguarded = O.adamw(0.1, skip_nonfinite=False)
     p3, s3, _ = unguarded.update(bad, unguarded.init(params), params)
     assert np.isnan(np.asarray(p3["w"])).any() and int(s3.step) == 1
