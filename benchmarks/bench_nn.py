@@ -14,7 +14,9 @@ adamw(warmup_cosine_decay_schedule, mask=ndim>=2))`, which has no non-finite gua
 strictly more work). flax and optax are comparison-only imports; without them only our rows
 are printed. Timing alternates the two in rounds (A B, B A, ...: 6 rounds at the full size);
 `ratio` compares the best round medians, `ratio_rounds` is the mean of the per-round ratios with
-its 95% t interval [ratio_lo, ratio_hi], the noise the comparison has to beat.
+its 95% t interval [ratio_lo, ratio_hi], the noise the comparison has to beat. `gflop`,
+`hlo_mb` and `kernels` describe each compiled step (XLA's cost estimate and the number of
+kernel-launching instructions), so a gap can be traced to the program.
 
     python benchmarks/bench_nn.py [--size small|full] [--out FILE] [--norm group|none|both]
 """
