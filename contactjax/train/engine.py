@@ -368,7 +368,7 @@ class MetricsLog:
         self.path = Path(path)
 
     def truncate_after(self, step: int) -> None:
-        if not self.path.exists():
+        if not parallel.is_primary() or not self.path.exists():  # one writer, as in `write`
             return
         keep = [ln for ln in self.path.read_text().splitlines()
                 if ln.strip() and json.loads(ln).get("step", 0) <= step]
