@@ -394,9 +394,10 @@ def _train_runs(configs, dirs, *, pools, data_dir, stream, resume, progress, sto
             pools = load_pools(data_dir, config) if data_dir is not None else make_pools(config)
         train_pool, eval_pool = pools
         source = None
+    data_s = None
     if made:
         jax.block_until_ready((train_pool, eval_pool))
-    data_s = time.perf_counter() - t0 if made else None
+        data_s = time.perf_counter() - t0
     task = model_task(config, streamed=stream)
     traj, t0 = eval_indices(eval_pool, config)
     eval_data = (eval_pool, jnp.asarray(traj), jnp.asarray(t0))

@@ -13,6 +13,8 @@ from contactjax.ode import odeint, odeint_controls
 MODES = ["checkpoint", "backsolve", "direct"]
 # every gradient mode plus backsolve with the Bogacki–Shampine backward pair, and RK4
 ALL = [*MODES, "backsolve-bosh3", "rk4"]
+TS = np.array([0.0, 0.4, 0.5, 1.3, 2.0])
+TOL = dict(rtol=1e-10, atol=1e-10, max_steps=400)
 
 
 def _kw(mode):
@@ -25,8 +27,6 @@ def _kw(mode):
         return dict(adjoint="backsolve", backsolve_method="bosh3", rtol=1e-9, atol=1e-9,
                     max_steps=4000)
     return dict(adjoint=mode, **TOL)
-TS = np.array([0.0, 0.4, 0.5, 1.3, 2.0])
-TOL = dict(rtol=1e-10, atol=1e-10, max_steps=400)
 
 
 def _f(y, t, p, scale):
@@ -128,4 +128,3 @@ def test_control_gradients(mode):
         _, g1 = lg(x, jnp.zeros(TS.size).at[1].set(1.0))
         np.testing.assert_array_equal(np.asarray(g1[1][1:]), 0.0)
         assert np.all(np.asarray(g1[1][0]) != 0.0)
-
