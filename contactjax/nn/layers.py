@@ -423,16 +423,14 @@ def _normalize_affine(x: Array, groups: int, spatial: bool, scale: Array, bias: 
 
 
 def _spatial_group_norm(x: Array, groups: int, scale: Array, bias: Array, eps: float) -> Array:
-    """GroupNorm of `x: [B, ..., C]` through per-channel statistics.
+    """GroupNorm of `x: [B, ..., C]` through per-channel sums.
 
     The reductions run over the spatial axes only, keeping channels minor (on a GPU a plain
     column reduction; reducing H, W and the group's channels at once moved ~10% more bytes per
-    train step, see benchmarks/RESULTS.md). Each channel c is shifted by its first element k_c
-    (the one-pass formula of `_normalize_affine`, stop-gradient); the channels of a group are
-    then combined exactly (the parallel variance of Chan et al. 1979): with means m_c and
-    variances v_c over the same count, the group has mean m = mean_c m_c and variance
-    mean_c (v_c + (m_c - m)^2). Means are taken relative to the group's first channel's shift,
-    so no large offset is ever subtracted from a large value.
+    train step, see benchmarks/RESULTS.md). Every channel of a group is shifted by the same
+    k_g, the group's first element (the shifted-data formula of `_normalize_affine`,
+    stop-gradient), so the per-channel sums E[d] and E[d^2] average straight into the
+    group's, and var = E_g[d^2] - E_g[d]^2.
     """
     c = x.shape[-1]
     gshape = (groups, c // groups)
@@ -441,19 +439,15 @@ def _spatial_group_norm(x: Array, groups: int, scale: Array, bias: Array, eps: f
     k = xf
     for ax in sp:
         k = lax.slice_in_dim(k, 0, 1, axis=ax)
-    k = lax.stop_gradient(k)  # [B, 1.., C]
-    d = xf - k
-    s1 = jnp.mean(d, axis=sp, keepdims=True)  # per-channel E[x - k_c]
-    v_c = jnp.maximum(jnp.mean(jnp.square(d), axis=sp, keepdims=True) - jnp.square(s1), 0.0)
+    shape = k.shape  # [B, 1.., C]
     to_g = lambda z: z.reshape(z.shape[:-1] + gshape)  # noqa: E731
-    kg = to_g(k)
-    delta = kg - kg[..., :1]  # k_c - k_first: a difference of nearby inputs, exact
-    m_c = delta + to_g(s1)  # channel means relative to the group's first shift
-    m_g = jnp.mean(m_c, axis=-1, keepdims=True)
-    var = jnp.mean(to_g(v_c) + jnp.square(m_c - m_g), axis=-1, keepdims=True)
-    a = lax.rsqrt(var + eps) * scale.reshape(gshape)
-    off = bias.reshape(gshape) + (delta - m_g) * a  # y = (x - k_c + k_c - mean) a + bias
-    y = d * a.reshape(k.shape) + off.reshape(k.shape)
+    k = jnp.broadcast_to(to_g(k)[..., :1], shape[:-1] + gshape)  # k_g on each channel
+    d = xf - lax.stop_gradient(k.reshape(shape))
+    m = jnp.mean(to_g(jnp.mean(d, axis=sp, keepdims=True)), axis=-1, keepdims=True)
+    s2 = jnp.mean(to_g(jnp.mean(jnp.square(d), axis=sp, keepdims=True)), axis=-1, keepdims=True)
+    a = lax.rsqrt(jnp.maximum(s2 - jnp.square(m), 0.0) + eps) * scale.reshape(gshape)
+    off = bias.reshape(gshape) - m * a  # y = (d - E[d]) a + bias
+    y = d * a.reshape(shape) + off.reshape(shape)
     return y.astype(x.dtype)
 
 

@@ -320,12 +320,13 @@ def test_norm_one_pass_statistics_survive_large_offsets_and_have_exact_gradients
     with jax.enable_x64(True):
         ref = jax.jit(two_pass)(jnp.asarray(x, jnp.float64))
     np.testing.assert_allclose(y, ref, atol=2e-4)
-    # channels of one group at different large offsets: the per-channel statistics are
-    # combined into the group's (between-channel spread included)
-    xc = (1e4 + 3.0 * np.arange(4) + RNG.normal(size=(2, 3, 3, 4))).astype(np.float32)
-    with jax.enable_x64(True):
-        ref = jax.jit(two_pass)(jnp.asarray(xc, jnp.float64))
-    np.testing.assert_allclose(jax.jit(gn.apply)(p, jnp.asarray(xc)), ref, atol=2e-4)
+    # channels of one group at different large offsets (the group's one shift is near the
+    # first, far from the second): the between-channel spread enters the variance
+    for offsets in (1e4 + 3.0 * np.arange(4), np.array([0.0, 1e4, 1e4, 0.0])):
+        xc = (offsets + RNG.normal(size=(2, 3, 3, 4))).astype(np.float32)
+        with jax.enable_x64(True):
+            ref = jax.jit(two_pass)(jnp.asarray(xc, jnp.float64))
+        np.testing.assert_allclose(jax.jit(gn.apply)(p, jnp.asarray(xc)), ref, atol=2e-4)
     x0 = jnp.asarray(x - 1e4)
     g_small = jax.jit(jax.grad(lambda x: jnp.sum(jnp.sin(gn.apply(p, x)))))(x0)
     with jax.enable_x64(True):
