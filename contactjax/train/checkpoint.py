@@ -86,20 +86,37 @@ def read_config(run_dir: str | Path) -> Config:
     return Config.load(Path(run_dir) / CONFIG_FILE)
 
 
+# Settings a resumed run may change: the step count, the cadence, and the held-out set (which
+# trajectories and windows are evaluated, never what is trained: the held-out pool has its own
+# key). A changed held-out set is logged by the trainer (`heldout_changes`).
+RESUME_FREE = {"data": ("eval_traj",),
+               "train": ("steps", "eval_every", "checkpoint_every", "eval_batches")}
+HELDOUT_FIELDS = (("data", "eval_traj"), ("train", "eval_batches"))
+
+
 def shapes_differ(a: Config, b: Config) -> list[str]:
     """The stage configs whose change makes a checkpoint of `a` unusable for `b` (or unfair).
 
-    Everything but the TrainConfig's step count and cadence must match to resume.
+    Everything but `RESUME_FREE` (the step count, the eval/checkpoint cadence and the held-out
+    set's size) must match to resume.
     """
-    out = [name for name in ("sim", "render", "data", "ode", "model") if getattr(a, name) !=
-           getattr(b, name)]
-    ta, tb = json.loads(a.to_json())["train"], json.loads(b.to_json())["train"]
-    for k in ("steps", "eval_every", "checkpoint_every"):
-        ta.pop(k, None)
-        tb.pop(k, None)
-    if ta != tb:
-        out.append("train")
+    ja, jb = json.loads(a.to_json()), json.loads(b.to_json())
+    out = []
+    for name in ("sim", "render", "data", "ode", "model", "train"):
+        sa, sb = dict(ja[name]), dict(jb[name])
+        for k in RESUME_FREE.get(name, ()):
+            sa.pop(k, None)
+            sb.pop(k, None)
+        if sa != sb:
+            out.append(name)
     return out
+
+
+def heldout_changes(a: Config, b: Config) -> dict[str, list[Any]]:
+    """{"stage.field": [old, new]} for the held-out set's settings that differ from a to b."""
+    return {f"{stage}.{k}": [getattr(getattr(a, stage), k), getattr(getattr(b, stage), k)]
+            for stage, k in HELDOUT_FIELDS
+            if getattr(getattr(a, stage), k) != getattr(getattr(b, stage), k)}
 
 
 def describe(meta: dict[str, Any]) -> str:
@@ -107,5 +124,5 @@ def describe(meta: dict[str, Any]) -> str:
 
 
 __all__ = ["CHECKPOINT_FILE", "CONFIG_FILE", "METRICS_FILE", "checkpoint_path",
-           "load_checkpoint", "read_config", "save_checkpoint", "shapes_differ",
-           "write_config"]
+           "heldout_changes", "load_checkpoint", "read_config", "save_checkpoint",
+           "shapes_differ", "write_config"]

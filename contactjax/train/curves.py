@@ -5,11 +5,18 @@
 A run converged in a held-out term (eval records) at the first evaluation from which every later
 evaluation stays within `tol` (relative) of the best value the run reached. That alone would call
 any run converged at its end, so a run whose last quarter of evaluations still improved on the
-best of the earlier ones by more than `tol` is reported as still improving, not converged, and
-a run with fewer than `MIN_EVALS` evaluations of a term is not judged at all. The row "all" is
+best of the earlier ones by more than `tol` is reported as still improving, not converged; one
+whose final evaluation is worse than its best by more than `tol` has no such evaluation and is
+reported as rose, not converged; and a run with fewer than `MIN_EVALS` evaluations of a term
+is not judged at all. The row "all" is
 the last of the terms' convergence steps, when every reconstruction and dynamics term converged
 (the total and the contact term are left out of it: a contact classifier that over-fits raises
 both while the model still improves).
+
+A resumed run whose held-out set was changed (a "heldout_changed" event: another
+DataConfig.eval_traj or TrainConfig.eval_batches) is judged on the evaluations after its last
+change only, as earlier ones measured other trajectories; a term converged at the first of
+those evaluations converged there *at the latest* (`heldout_since` gives the step).
 
 Wall time is the trainer's own clock, stitched over resumed segments: each process logs the
 seconds it spent making its data (a "data" event: simulating and rendering the pool, or reading
@@ -69,8 +76,10 @@ def converged_at(steps: Sequence[int], values: Sequence[float], tol: float
     """Convergence of one held-out curve (lower is better).
 
     Returns {"step": first step from which every value is within tol of the best (None if the
-    curve is too short or non-finite), "best", "final", "still_improving": the last quarter of
-    the evaluations improved on the earlier best by more than tol}.
+    curve is too short or non-finite, or if its final value is not within tol of the best),
+    "best", "final", "still_improving": the last quarter of the evaluations improved on the
+    earlier best by more than tol, "rose": the final value is above the best by more than tol
+    (the curve got worse after its best: over-fitting, or drift of what it measures)}.
 
     Raises:
       ValueError: tol not in (0, 1), or steps and values of different lengths.
@@ -83,22 +92,25 @@ def converged_at(steps: Sequence[int], values: Sequence[float], tol: float
         raise ValueError(f"steps and values: expected equal 1-d lengths, got {s.shape} and "
                          f"{v.shape}")
     if len(v) < 2 or not np.all(np.isfinite(v)):
-        return {"step": None, "best": None, "final": None, "still_improving": None}
+        return {"step": None, "best": None, "final": None, "still_improving": None,
+                "rose": None}
     best = float(v.min())
     within = v <= best + tol * abs(best)
-    # first index from which every later value is within tol of the best
-    tail_ok = np.flip(np.cumprod(np.flip(within)).astype(bool))
-    first = int(np.argmax(tail_ok))
     q = max(1, len(v) // 4)
     early_best = float(v[:-q].min())
     still = bool(early_best - float(v[-q:].min()) > tol * abs(early_best))
-    return {"step": int(s[first]), "best": best, "final": float(v[-1]),
-            "still_improving": still}
+    rose = not bool(within[-1])
+    # first index from which every later value is within tol of the best (none if it rose)
+    tail_ok = np.flip(np.cumprod(np.flip(within)).astype(bool))
+    first = None if rose else int(s[int(np.argmax(tail_ok))])
+    return {"step": first, "best": best, "final": float(v[-1]), "still_improving": still,
+            "rose": rose}
 
 
 def run_convergence(run_dir: str | Path, tol: float = 0.02,
                     terms: Sequence[str] = TERMS) -> list[dict[str, Any]]:
-    """One row per held-out term of a run: convergence step, its wall time, best and final value.
+    """One row per held-out term of a run: convergence step, its wall time, best and final value
+    (over the evaluations since the last held-out change, step `heldout_since`, if any).
 
     Raises:
       FileNotFoundError: no metrics.jsonl in run_dir.
@@ -108,9 +120,14 @@ def run_convergence(run_dir: str | Path, tol: float = 0.02,
     if not path.exists():
         raise FileNotFoundError(f"run_dir: no metrics.jsonl in {run_dir}")
     records = read_metrics(path, None)
-    evals = [r for r in records if r.get("kind") == "eval"]
+    changed = [i for i, r in enumerate(records)
+               if r.get("kind") == "event" and r.get("event") == "heldout_changed"]
+    since = int(records[changed[-1]]["step"]) if changed else None
+    evals = [r for r in records[(changed[-1] + 1 if changed else 0):] if r.get("kind") == "eval"]
     if not evals:
-        raise ValueError(f"{path}: no eval records (the run evaluated nothing)")
+        raise ValueError(f"{path}: no eval records (the run evaluated nothing"
+                         + ("" if since is None else
+                            f" since its held-out set changed at step {since}") + ")")
     t_steps, t_secs = wall_clock(records)
     total_s = float(t_secs[-1]) if len(t_secs) else math.nan
     last_step = int(t_steps[-1]) if len(t_steps) else 0
@@ -125,13 +142,14 @@ def run_convergence(run_dir: str | Path, tol: float = 0.02,
         at = c["step"]
         wall = (float(np.interp(at, t_steps, t_secs)) if at is not None and len(t_steps)
                 else None)
-        converged = (None if len(pts) < MIN_EVALS or at is None
-                     else c["still_improving"] is False)
+        converged = (None if len(pts) < MIN_EVALS or c["best"] is None
+                     else c["still_improving"] is False and not c["rose"])
         rows.append({"run": str(run_dir), "term": term, "evals": len(pts),
-                     "converged": converged, "step": at,
+                     "converged": converged, "rose": c["rose"], "step": at,
                      "minutes": None if wall is None else wall / 60.0,
                      "best": c["best"], "final": c["final"],
-                     "last_step": last_step, "total_minutes": total_s / 60.0})
+                     "last_step": last_step, "total_minutes": total_s / 60.0,
+                     "heldout_since": since})
     model_rows = [r for r in rows if r["term"] in MODEL_TERMS]
     if model_rows:
         flags = [r["converged"] for r in model_rows]
@@ -141,10 +159,11 @@ def run_convergence(run_dir: str | Path, tol: float = 0.02,
         rows.append({"run": str(run_dir), "term": "all",
                      "evals": min(r["evals"] for r in model_rows),
                      "converged": done if all(f is not None for f in flags) else None,
+                     "rose": any(r["rose"] is True for r in model_rows),
                      "step": None if last is None else last["step"],
                      "minutes": None if last is None else last["minutes"],
                      "best": None, "final": None, "last_step": last_step,
-                     "total_minutes": total_s / 60.0})
+                     "total_minutes": total_s / 60.0, "heldout_since": since})
     return rows
 
 
@@ -169,8 +188,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             rows.extend(run_convergence(d, args.tol))
         except (FileNotFoundError, ValueError) as e:
             p.error(str(e))
-    cols = ["run", "term", "evals", "converged", "step", "minutes", "best", "final",
-            "last_step", "total_minutes"]
+    cols = ["run", "term", "evals", "converged", "rose", "step", "minutes", "best", "final",
+            "last_step", "total_minutes", "heldout_since"]
     print("| " + " | ".join(cols) + " |\n|" + "---|" * len(cols))
     for r in rows:
         print("| " + " | ".join(_fmt(r[c]) for c in cols) + " |")

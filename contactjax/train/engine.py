@@ -377,7 +377,9 @@ class MetricsLog:
     def write(self, record: dict[str, Any]) -> None:
         if not parallel.is_primary():  # one writer in a multi-host run
             return
-        rec = {k: (_json_value(v) if not isinstance(v, str) else v) for k, v in record.items()}
+        # strings and plain containers (an event's details) are written as they are
+        rec = {k: (v if isinstance(v, str | dict | list) else _json_value(v))
+               for k, v in record.items()}
         with self.path.open("a") as f:
             f.write(json.dumps(rec) + "\n")
             f.flush()

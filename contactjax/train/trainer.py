@@ -4,7 +4,8 @@
 `train` / `train_sweep` (further below) build the Task of the real model from a `Config`.
 
 Resume: when run_dir already holds a checkpoint of a run with the same configuration (the step
-count and the eval/checkpoint cadence may differ), training continues from it; metrics lines
+count, the eval/checkpoint cadence and the held-out set's size may differ:
+`checkpoint.RESUME_FREE`), training continues from it; metrics lines
 past the checkpoint's step are dropped from metrics.jsonl so the log reads as one run. Data for
 step s are drawn with fold_in(key, s), so a resumed run repeats exactly what an uninterrupted run
 does from that step (bitwise on CPU).
@@ -96,27 +97,28 @@ def _template(task: Task, optimizer: optim.Optimizer, config: Config) -> Any:
 
 
 def _prepare_dirs(run_dirs: Sequence[Path], configs: Sequence[Config], resume: bool
-                  ) -> list[bool]:
-    """Checks/creates run dirs; returns whether each holds a checkpoint to resume from."""
-    have = []
+                  ) -> tuple[list[bool], list[dict[str, list[Any]]]]:
+    """Checks/creates run dirs; returns whether each holds a checkpoint to resume from, and
+    each resumed run's held-out set changes (`checkpoint.heldout_changes`, {} if none)."""
+    have, changes = [], []
     for d, c in zip(run_dirs, configs, strict=True):
         d.mkdir(parents=True, exist_ok=True)
         exists = ckpt.checkpoint_path(d).exists()
         if exists and not resume:
             raise ValueError(f"run_dir {d} already holds a checkpoint; resume it or choose "
                              f"another directory")
-        if exists:
-            old = ckpt.read_config(d) if (d / ckpt.CONFIG_FILE).exists() else None
-            if old is not None and ckpt.shapes_differ(old, c):
-                raise ValueError(f"run_dir {d} holds a run with a different configuration "
-                                 f"({', '.join(ckpt.shapes_differ(old, c))}); choose another "
-                                 f"directory")
+        old = (ckpt.read_config(d) if exists and (d / ckpt.CONFIG_FILE).exists() else None)
+        if old is not None and ckpt.shapes_differ(old, c):
+            raise ValueError(f"run_dir {d} holds a run with a different configuration "
+                             f"({', '.join(ckpt.shapes_differ(old, c))}); choose another "
+                             f"directory")
         have.append(exists)
+        changes.append({} if old is None else ckpt.heldout_changes(old, c))
     if any(have) and not all(have):
         raise ValueError(f"run_dirs: only some runs have a checkpoint "
                          f"({[str(d) for d, h in zip(run_dirs, have, strict=True) if h]}); "
                          f"cannot resume a sweep partially")
-    return have
+    return have, changes
 
 
 def train_task(task: Task, configs: Sequence[Config], run_dirs: Sequence[str | Path], *,
@@ -161,7 +163,7 @@ def train_task(task: Task, configs: Sequence[Config], run_dirs: Sequence[str | P
     _check_shared(configs)
     tc = configs[0].train
     optimizer = make_optimizer(tc)
-    have = _prepare_dirs(run_dirs, configs, resume)
+    have, changes = _prepare_dirs(run_dirs, configs, resume)
     if all(have):
         template = _template(task, optimizer, configs[0])
         loaded = [ckpt.load_checkpoint(d, template)[0] for d in run_dirs]
@@ -176,12 +178,15 @@ def train_task(task: Task, configs: Sequence[Config], run_dirs: Sequence[str | P
         state, start = fresh_state(task, optimizer, configs, sweep), 0
         for d in run_dirs:
             (d / ckpt.METRICS_FILE).unlink(missing_ok=True)
-    for d, c in zip(run_dirs, configs, strict=True):
+    for d, c, changed in zip(run_dirs, configs, changes, strict=True):
         ckpt.write_config(d, c)
+        log = engine.MetricsLog(d / ckpt.METRICS_FILE)
+        if changed:  # later evaluations measure another set: curves reads them apart
+            log.write({"kind": "event", "step": start, "event": "heldout_changed",
+                       "changes": changed})
         if data_s is not None:
-            engine.MetricsLog(d / ckpt.METRICS_FILE).write(
-                {"kind": "event", "step": start, "event": "data",
-                 "data_s": float(data_s)})
+            log.write({"kind": "event", "step": start, "event": "data",
+                       "data_s": float(data_s)})
     by_dir = {d: c for d, c in zip(run_dirs, configs, strict=True)}
 
     def save(run_dir: Path, host_state: TrainState) -> None:

@@ -33,6 +33,24 @@ def test_a_curve_still_falling_is_flagged():
     assert c["step"] == 800 and c["still_improving"] is True
 
 
+def test_a_curve_that_rose_after_its_best_has_not_converged(tmp_path):
+    """Final value 30% above the best (tol 2%): no evaluation from which all later ones are
+    within tol, so no step, and the run's row says rose, not converged."""
+    steps = np.arange(1, 8) * 1000
+    vals = [0.0042, 0.0037, 0.0030, 0.0034, 0.0034, 0.0036, 0.0039]
+    c = cv.converged_at(steps, vals, 0.02)
+    assert c["step"] is None and c["rose"] is True and c["still_improving"] is False
+    assert _brute_first_within(vals, 0.02) is None
+    recs = _records() + [{"kind": "eval", "step": int(s), "dynamics": v, "mask_m": 0.1,
+                          "mask_e": 0.1, "flow_m": 0.1, "flow_e": 0.1}
+                         for s, v in zip(steps, vals, strict=True)]
+    (tmp_path / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in recs))
+    rows = {r["term"]: r for r in cv.run_convergence(tmp_path, tol=0.02)}
+    assert rows["dynamics"]["converged"] is False and rows["dynamics"]["rose"] is True
+    assert rows["mask_m"]["converged"] is True and rows["mask_m"]["rose"] is False
+    assert rows["all"]["converged"] is False and rows["all"]["rose"] is True
+
+
 def test_converged_at_edge_cases_and_errors():
     assert cv.converged_at([1, 2, 3], [1.0, np.nan, 0.5], 0.02)["step"] is None
     assert cv.converged_at([1], [1.0], 0.02)["step"] is None
@@ -97,3 +115,27 @@ def test_wall_clock_counts_data_time_of_each_segment():
     steps, secs = cv.wall_clock(recs)
     np.testing.assert_array_equal(steps, [100, 200, 300])
     np.testing.assert_allclose(secs, [30.0 + 10.0 + 4.0, 48.0, 48.0 + 2.0 + 5.0 + 3.0])
+
+
+def test_run_convergence_judges_only_evaluations_after_a_heldout_change(tmp_path):
+    """Evaluations before a "heldout_changed" event measured other trajectories: a curve
+    that is flat after the change converged at its first evaluation there, whatever came
+    before (here lower values that would otherwise be the best)."""
+    recs = _records()
+    pre = [(100, 0.1), (150, 0.1)]
+    post = [(200, 0.3), (250, 0.3), (300, 0.3), (350, 0.3)]
+    for step, dyn in pre:
+        recs.insert(2, {"kind": "eval", "step": step, "dynamics": dyn})
+    recs.append({"kind": "event", "step": 150, "event": "heldout_changed",
+                 "changes": {"data.eval_traj": [8, 256]}})
+    recs += [{"kind": "eval", "step": s, "dynamics": v} for s, v in post]
+    (tmp_path / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in recs))
+    row = {r["term"]: r for r in cv.run_convergence(tmp_path, tol=0.02)}["dynamics"]
+    assert row["evals"] == len(post) and row["best"] == pytest.approx(0.3)
+    assert row["converged"] is True and row["step"] == 200 and row["heldout_since"] == 150
+    # without the event all six evaluations count, 0.1 is the best and the curve rose
+    plain = [r for r in recs if r.get("event") != "heldout_changed"]
+    (tmp_path / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in plain))
+    row = {r["term"]: r for r in cv.run_convergence(tmp_path, tol=0.02)}["dynamics"]
+    assert row["evals"] == 6 and row["heldout_since"] is None
+    assert row["rose"] is True and row["converged"] is False and row["step"] is None

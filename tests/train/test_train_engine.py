@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -196,3 +198,31 @@ def test_resume_with_another_configuration_is_refused(uninterrupted, task, data)
         train_task(task, [other], [d], data=data, progress=False)
     with pytest.raises(ValueError, match="already holds a checkpoint"):
         train_task(task, [cfg], [d], data=data, progress=False, resume=False)
+
+
+def test_resume_may_change_the_heldout_set_and_logs_it(uninterrupted, task, data, tmp_path):
+    """eval_traj / eval_batches (what is evaluated, not what is trained) may change on resume;
+    the change is logged as an event and the new config is written."""
+    d = tmp_path / "run"
+    shutil.copytree(uninterrupted[0], d)
+    cfg = config()
+    new = cfg.replace(data=dataclasses.replace(cfg.data, eval_traj=cfg.data.eval_traj + 5),
+                      train=dataclasses.replace(cfg.train, eval_batches=3))
+    assert ckpt.shapes_differ(cfg, new) == []
+    assert ckpt.heldout_changes(cfg, new) == {
+        "data.eval_traj": [cfg.data.eval_traj, cfg.data.eval_traj + 5],
+        "train.eval_batches": [cfg.train.eval_batches, 3]}
+    assert ckpt.shapes_differ(cfg, new.replace(data=dataclasses.replace(new.data, K=4))) == [
+        "data"]
+    assert ckpt.shapes_differ(cfg, new.replace(train=dataclasses.replace(new.train,
+                                                                          lr=0.5))) == ["train"]
+    train_task(task, [new], [d], data=data, progress=False)
+    ev = [r for r in read_metrics(d / ckpt.METRICS_FILE, "event")
+          if r["event"] == "heldout_changed"]
+    assert len(ev) == 1 and ev[0]["changes"] == ckpt.heldout_changes(cfg, new)
+    assert ev[0]["step"] == cfg.train.steps
+    assert ckpt.read_config(d) == new
+    # resuming again with the same settings logs nothing more
+    train_task(task, [new], [d], data=data, progress=False)
+    assert sum(r["event"] == "heldout_changed"
+               for r in read_metrics(d / ckpt.METRICS_FILE, "event")) == 1
