@@ -574,14 +574,17 @@ def _paper() -> Config:
     # decoding all 41 window times costs ~4x the flops of every 8th (the decoder is ~8x the
     # encoder per time). The residual model trains at 64.0 ms per step on an H100 (its first
     # 7000 steps: 8.5 min with compile and evaluations), so 16000 steps project to ~19 min.
-    # mask_e and flow_e were still improving at step 7000; convergence is not yet measured.
+    # Convergence is not yet measured. The held-out set is 256 trajectories (one chunk, ~6%
+    # more simulation) and 8 batches: 8 trajectories (the default) were too few to judge it,
+    # their held-out terms moved by 5-30% between evaluations.
     return Config(
-        data=DataConfig(n_traj=4096, n_frames=100, K=3, H=40, batch_size=256, shard_traj=256),
+        data=DataConfig(n_traj=4096, n_frames=100, K=3, H=40, batch_size=256, shard_traj=256,
+                        eval_traj=256),
         render=RenderConfig(width=64, height=64, chunk=8192),
         model=ModelConfig(latent_dim=16, enc_channels=(32, 64, 128), dec_channels=(128, 64, 32),
                           mlp_width=128, mlp_depth=2, classifier_width=128, recon_every=8),
         train=TrainConfig(steps=16000, steps_per_call=100, eval_every=1000,
-                          checkpoint_every=1000),
+                          checkpoint_every=1000, eval_batches=8),
     )
 
 
