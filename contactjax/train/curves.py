@@ -8,10 +8,12 @@ any run converged at its end, so a run whose last quarter of evaluations still i
 best of the earlier ones by more than `tol` is reported as still improving, not converged; one
 whose final evaluation is worse than its best by more than `tol` has no such evaluation and is
 reported as rose, not converged; and a run with fewer than `MIN_EVALS` evaluations of a term
-is not judged at all. The row "all" is
-the last of the terms' convergence steps, when every reconstruction and dynamics term converged
-(the total and the contact term are left out of it: a contact classifier that over-fits raises
-both while the model still improves).
+is not judged at all. The row "all" is the last of the terms' convergence steps, when every
+reconstruction and dynamics term converged (the total and the contact term are left out of it:
+a contact classifier that over-fits raises both while the model still improves). The row
+"model_sum" judges the objective of those five terms, their sum with the run's loss weights
+(config.json; 1 without it): the terms trade against each other (a sharper reconstruction can
+cost latent predictability), so the sum may settle while a term still moves.
 
 A resumed run whose held-out set was changed (a "heldout_changed" event: another
 DataConfig.eval_traj or TrainConfig.eval_batches) is judged on the evaluations after its last
@@ -69,6 +71,15 @@ def wall_clock(records: Sequence[dict[str, Any]]) -> tuple[np.ndarray, np.ndarra
             steps.append(int(r["step"]))
             secs.append(offset + seg_start + seg_last)
     return np.asarray(steps, np.int64), np.asarray(secs, np.float64)
+
+
+def _model_weights(run_dir: Path) -> dict[str, float]:
+    """The run's loss weights of MODEL_TERMS (from config.json; 1 when there is none)."""
+    from contactjax.config import Config, LossWeights
+
+    path = run_dir / "config.json"
+    w = Config.load(path).train.loss_weights if path.exists() else LossWeights()
+    return {k: float(getattr(w, k)) for k in MODEL_TERMS}
 
 
 def converged_at(steps: Sequence[int], values: Sequence[float], tol: float
@@ -131,8 +142,12 @@ def run_convergence(run_dir: str | Path, tol: float = 0.02,
     t_steps, t_secs = wall_clock(records)
     total_s = float(t_secs[-1]) if len(t_secs) else math.nan
     last_step = int(t_steps[-1]) if len(t_steps) else 0
+    weights = _model_weights(Path(run_dir))
+    for r in evals:
+        if all(isinstance(r.get(k), int | float) for k in MODEL_TERMS):
+            r["model_sum"] = sum(weights[k] * float(r[k]) for k in MODEL_TERMS)
     rows = []
-    for term in terms:
+    for term in (*terms, "model_sum"):
         pts = [(int(r["step"]), float(r[term])) for r in evals
                if isinstance(r.get(term), int | float)]
         if not pts:
@@ -151,6 +166,7 @@ def run_convergence(run_dir: str | Path, tol: float = 0.02,
                      "last_step": last_step, "total_minutes": total_s / 60.0,
                      "heldout_since": since})
     model_rows = [r for r in rows if r["term"] in MODEL_TERMS]
+    rows.sort(key=lambda r: r["term"] == "model_sum")  # after the terms, before "all"
     if model_rows:
         flags = [r["converged"] for r in model_rows]
         done = all(f is True for f in flags)

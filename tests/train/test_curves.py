@@ -1,5 +1,6 @@
 """Time-to-convergence from metrics.jsonl (contactjax.train.curves)."""
 
+import dataclasses
 import json
 
 import numpy as np
@@ -139,3 +140,27 @@ def test_run_convergence_judges_only_evaluations_after_a_heldout_change(tmp_path
     row = {r["term"]: r for r in cv.run_convergence(tmp_path, tol=0.02)}["dynamics"]
     assert row["evals"] == 6 and row["heldout_since"] is None
     assert row["rose"] is True and row["converged"] is False and row["step"] is None
+
+
+def test_model_sum_weights_the_five_model_terms_with_the_runs_loss_weights(tmp_path):
+    """model_sum = sum_k w_k term_k over dynamics and the four reconstruction terms (the
+    contact term and the total left out), weights from config.json, 1 without it."""
+    from contactjax.config import Config, LossWeights
+
+    rng = np.random.default_rng(3)
+    names = ("dynamics", "mask_m", "mask_e", "flow_m", "flow_e")
+    vals = rng.uniform(0.1, 1.0, size=(6, 5))
+    recs = _records() + [{"kind": "eval", "step": 100 * (i + 1), "contact": 9.0, "loss": 9.0,
+                          **dict(zip(names, v, strict=True))} for i, v in enumerate(vals)]
+    (tmp_path / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in recs))
+    row = {r["term"]: r for r in cv.run_convergence(tmp_path)}["model_sum"]
+    assert row["final"] == pytest.approx(vals[-1].sum())
+    assert row["best"] == pytest.approx(vals.sum(axis=1).min())
+    w = np.array([2.0, 0.5, 1.0, 3.0, 0.0])
+    cfg = Config()
+    cfg.replace(train=dataclasses.replace(
+        cfg.train, loss_weights=LossWeights(**dict(zip(names, w, strict=True))))).save(
+        tmp_path / "config.json")
+    rows = cv.run_convergence(tmp_path)
+    assert [r["term"] for r in rows][-2:] == ["model_sum", "all"]
+    assert rows[-2]["final"] == pytest.approx(float(vals[-1] @ w))
