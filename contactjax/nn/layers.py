@@ -400,51 +400,30 @@ def _normalize_affine(x: Array, groups: int, spatial: bool, scale: Array, bias: 
     over all axes between batch and channels; computed in float32.
 
     One pass over x with the shifted-data formula (Chan, Golub & LeVeque 1983):
-    var = E[d^2] - E[d]^2 with d = x - k, k the first element of each group, so the sum and
-    sum of squares fuse into one read of x yet keep two-pass accuracy when |mean| >> std
-    (var does not depend on k, so k's gradient is exactly zero and is stopped). The affine
-    is folded into per-group coefficients, `y = d * a + (bias - E[d] * a)` with
-    `a = scale / sqrt(var + eps)`: one multiply-add per element, forward and backward.
-    `spatial` statistics go through `_spatial_group_norm` instead.
-    """
-    if spatial and x.ndim > 2:
-        return _spatial_group_norm(x, groups, scale, bias, eps)
-    c = x.shape[-1]
-    xg = x.reshape(x.shape[:-1] + (groups, c // groups))
-    xg = xg.astype(jnp.promote_types(x.dtype, jnp.float32))
-    axes = (xg.ndim - 1,)
-    k = lax.stop_gradient(lax.slice_in_dim(xg, 0, 1, axis=-1))
-    d = xg - k
-    m1 = jnp.mean(d, axis=axes, keepdims=True)
-    var = jnp.maximum(jnp.mean(jnp.square(d), axis=axes, keepdims=True) - jnp.square(m1), 0.0)
-    a = lax.rsqrt(var + eps) * scale.reshape(groups, c // groups)
-    y = d * a + (bias.reshape(groups, c // groups) - m1 * a)
-    return y.reshape(x.shape).astype(x.dtype)
-
-
-def _spatial_group_norm(x: Array, groups: int, scale: Array, bias: Array, eps: float) -> Array:
-    """GroupNorm of `x: [B, ..., C]` through per-channel sums.
-
-    The reductions run over the spatial axes only, keeping channels minor (on a GPU a plain
-    column reduction; reducing H, W and the group's channels at once moved ~10% more bytes per
-    train step, see benchmarks/RESULTS.md). Every channel of a group is shifted by the same
-    k_g, the group's first element (the shifted-data formula of `_normalize_affine`,
-    stop-gradient), so the per-channel sums E[d] and E[d^2] average straight into the
-    group's, and var = E_g[d^2] - E_g[d]^2.
+    var = E[d^2] - E[d]^2 with d = x - k, k the group's first element, so the sum and sum of
+    squares fuse into one read of x yet keep two-pass accuracy when |mean| >> std (var does
+    not depend on k, so k's gradient is exactly zero and is stopped). The spatial reductions
+    run per channel, keeping channels minor (on a GPU a plain column reduction; reducing H, W
+    and the group's channels at once moved ~10% more bytes per train step, see
+    benchmarks/RESULTS.md): every channel of a group shares k, so the channels' E[d] and
+    E[d^2] then average straight into the group's. The affine is folded into per-group
+    coefficients, `y = d * a + (bias - E[d] * a)` with `a = scale / sqrt(var + eps)`: one
+    multiply-add per element, forward and backward.
     """
     c = x.shape[-1]
     gshape = (groups, c // groups)
     xf = x.astype(jnp.promote_types(x.dtype, jnp.float32))
-    sp = tuple(range(1, x.ndim - 1))
+    sp = tuple(range(1, x.ndim - 1)) if spatial else ()
     k = xf
     for ax in sp:
         k = lax.slice_in_dim(k, 0, 1, axis=ax)
-    shape = k.shape  # [B, 1.., C]
+    shape = k.shape  # [B, 1.., C] (spatial) or x.shape
     to_g = lambda z: z.reshape(z.shape[:-1] + gshape)  # noqa: E731
     k = jnp.broadcast_to(to_g(k)[..., :1], shape[:-1] + gshape)  # k_g on each channel
     d = xf - lax.stop_gradient(k.reshape(shape))
-    m = jnp.mean(to_g(jnp.mean(d, axis=sp, keepdims=True)), axis=-1, keepdims=True)
-    s2 = jnp.mean(to_g(jnp.mean(jnp.square(d), axis=sp, keepdims=True)), axis=-1, keepdims=True)
+    per_c = (lambda z: jnp.mean(z, axis=sp, keepdims=True)) if sp else (lambda z: z)
+    m = jnp.mean(to_g(per_c(d)), axis=-1, keepdims=True)  # E[d] of each group
+    s2 = jnp.mean(to_g(per_c(jnp.square(d))), axis=-1, keepdims=True)  # E[d^2]
     a = lax.rsqrt(jnp.maximum(s2 - jnp.square(m), 0.0) + eps) * scale.reshape(gshape)
     off = bias.reshape(gshape) - m * a  # y = (d - E[d]) a + bias
     y = d * a.reshape(shape) + off.reshape(shape)

@@ -42,6 +42,7 @@ from typing import Any
 
 import numpy as np
 
+from contactjax.config import Config, LossWeights
 from contactjax.train.engine import read_metrics
 
 TERMS = ("loss", "dynamics", "mask_m", "mask_e", "flow_m", "flow_e", "contact")
@@ -75,8 +76,6 @@ def wall_clock(records: Sequence[dict[str, Any]]) -> tuple[np.ndarray, np.ndarra
 
 def _model_weights(run_dir: Path) -> dict[str, float]:
     """The run's loss weights of MODEL_TERMS (from config.json; 1 when there is none)."""
-    from contactjax.config import Config, LossWeights
-
     path = run_dir / "config.json"
     w = Config.load(path).train.loss_weights if path.exists() else LossWeights()
     return {k: float(getattr(w, k)) for k in MODEL_TERMS}
