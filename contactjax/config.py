@@ -357,6 +357,9 @@ class ModelConfig:
     depth_scale: float = 0.25
     # Gradient of L^d through the gate c_hat inside the vector field: "full" or "stop".
     gate_grad: Literal["full", "stop"] = "full"
+    # Gradient of L^c into the encoder: "full" (the proposal) or "stop" (ĉ learns from the
+    # latents the other terms shape, so the encoder cannot memorise contact labels).
+    contact_grad: Literal["full", "stop"] = "full"
     # L^d target: "grad" (the proposal's literal loss) or "stop" (stop_gradient on the
     # encoder's target: lower scale-free rollout error in a small CPU ablation, but L^d itself
     # can then rise while the latents spread; see experiments/RESULTS.md).
@@ -375,6 +378,7 @@ class ModelConfig:
         _check_range(o, "depth_center", self.depth_center, -1e3, 1e3)
         _check_range(o, "depth_scale", self.depth_scale, 0.0, 1e3, lo_open=True)
         _check_choice(o, "gate_grad", self.gate_grad, {"full", "stop"})
+        _check_choice(o, "contact_grad", self.contact_grad, {"full", "stop"})
         _check_choice(o, "rollout_target", self.rollout_target, {"grad", "stop"})
         _check_choice(o, "rollout_scale", self.rollout_scale, {"none", "variance"})
         _check_int(o, "latent_dim", self.latent_dim, 1, 4096)

@@ -25,6 +25,8 @@ Design decisions (each module's docstring gives the details):
   rollout_target="stop" freezes the targets. The trainer measures which works best.
 - The gate ĉ inside the vector field receives gradients from L^d by default
   (ModelConfig.gate_grad="full", the proposal's joint training); "stop" trains ĉ by L^c only.
+- L^c reaches the encoder by default (ModelConfig.contact_grad="full", the proposal); "stop"
+  trains ĉ on stop-gradient latents, so only the reconstruction and rollout terms shape them.
 - The black-box baseline's hidden width is chosen so that its vector field has as many
   parameters as the residual model's vector field including the classifier (within ~1%).
 """

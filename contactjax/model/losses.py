@@ -214,7 +214,8 @@ def loss_terms(params: PyTree, spec: ModelSpec, batch: Batch, *,
         "flow_m": flow_loss(dec["flow_m"], batch.flow_m[:, sel], mask_m),
         "flow_e": flow_loss(dec["flow_e"], batch.flow_e[:, sel], mask_e),
     }
-    c_logits = model.contact_logits(params, spec, x)
+    x_c = jax.lax.stop_gradient(x) if cfg.contact_grad == "stop" else x
+    c_logits = model.contact_logits(params, spec, x_c)
     terms["contact"] = contact_loss(c_logits, batch.contact)
 
     ts = jnp.arange(H * S + 1, dtype=jnp.float32) * jnp.asarray(batch.dt, jnp.float32)

@@ -118,6 +118,25 @@ def test_rollout_target_modes_change_only_the_encoder_gradient(setup):
     assert np.all(np.asarray(g_grad["autoencoder"]["decoder"]["dense"]["w"]) == 0)
 
 
+def test_contact_grad_stop_keeps_the_encoder_out_of_the_contact_term(setup):
+    params, batch = setup
+
+    def contact_grad(cfg):
+        spec = dataclasses.replace(SPEC, model=cfg)
+        return jax.grad(lambda p: losses.loss_terms(p, spec, batch)["contact"])(params)
+
+    full = contact_grad(SPEC.model)
+    stop = contact_grad(dataclasses.replace(SPEC.model, contact_grad="stop"))
+    leaves = lambda t: [np.asarray(a) for a in jax.tree_util.tree_leaves(t)]
+    assert max(np.max(np.abs(a)) for a in leaves(full["autoencoder"]["encoder"])) > 1e-6
+    assert all(np.all(a == 0) for a in leaves(stop["autoencoder"]["encoder"]))
+    # the classifier itself is trained the same way in both modes
+    for a, b in zip(leaves(full["dynamics"]["classifier"]),
+                    leaves(stop["dynamics"]["classifier"]), strict=True):
+        np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-9)
+    assert max(np.max(np.abs(a)) for a in leaves(stop["dynamics"]["classifier"])) > 1e-6
+
+
 def test_batch_shape_errors(setup):
     params, batch = setup
     with pytest.raises(ValueError, match="batch.u has shape"):
