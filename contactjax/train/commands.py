@@ -5,11 +5,12 @@ The CLI (contactjax/cli.py) wires them as sub-commands:
     t = sub.add_parser("train", help=...);  add_train_arguments(t)  -> train_command(args)
     r = sub.add_parser("run", help=...);    add_run_arguments(r)    -> run_command(args)
 
-    contactjax train [--preset quick|paper] [--config FILE] [--model residual|blackbox]
-                     [--out DIR] [--steps N] [--seed S] [--sweep seeds=5 lr=1e-3,3e-4 ...]
-                     [--data DIR [--stream]] [--no-resume] [--no-progress]
-    contactjax run   [--preset quick|paper] [--config FILE] [--out DIR] [--steps N]
+    contactjax train [--preset quick|paper] [--config FILE] [--set PATH=VALUE ...]
+                     [--model residual|blackbox] [--out DIR] [--steps N] [--seed S]
+                     [--sweep seeds=5 lr=1e-3,3e-4 ...] [--data DIR [--stream]] [--no-resume]
                      [--no-progress]
+    contactjax run   [--preset quick|paper] [--config FILE] [--set PATH=VALUE ...] [--out DIR]
+                     [--steps N] [--no-progress]
 
 Both commands return an exit status: 0 done (or interrupted by SIGINT/SIGTERM after writing a
 checkpoint: run the same command again to resume), 1 a run diverged (its last good checkpoint
@@ -71,6 +72,11 @@ def _common(parser: argparse.ArgumentParser) -> None:
                         help="configuration preset (default: quick)")
     parser.add_argument("--config", type=Path, default=None,
                         help="a Config JSON file (overrides --preset)")
+    parser.add_argument("--set", dest="overrides", action="append", default=[],
+                        metavar="PATH=VALUE",
+                        help="set one config field (repeatable), applied after --preset or "
+                             "--config, e.g. --set model.contact_grad=stop --set "
+                             "train.loss_weights.contact=0.5")
     parser.add_argument("--steps", type=positive_int, default=None,
                         help="training steps (default: the config's train.steps)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -117,12 +123,13 @@ def add_run_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParse
 
 
 def load_config(args: argparse.Namespace) -> Any:
-    """The Config of the command line: --config or --preset, then --steps/--model/--seed.
+    """The Config of the command line: --config or --preset, then --set, then
+    --steps/--model/--seed.
 
     Raises:
-      ValueError: an unreadable/invalid --config file or an invalid combination.
+      ValueError: an unreadable/invalid --config file, a bad --set or an invalid combination.
     """
-    from contactjax.config import Config, preset
+    from contactjax.config import Config, preset, with_overrides
 
     if args.config is not None:
         if not args.config.is_file():
@@ -133,6 +140,11 @@ def load_config(args: argparse.Namespace) -> Any:
             raise ValueError(f"--config {str(args.config)!r}: {e}") from None
     else:
         cfg = preset(args.preset)
+    if getattr(args, "overrides", None):
+        try:
+            cfg = with_overrides(cfg, args.overrides)
+        except (ValueError, TypeError, KeyError) as e:
+            raise ValueError(f"--set: {e}") from None
     train_changes: dict[str, Any] = {}
     if getattr(args, "steps", None) is not None:
         train_changes["steps"] = args.steps

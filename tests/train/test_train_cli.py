@@ -71,3 +71,26 @@ def test_overrides_apply_to_the_preset(tmp_path):
     q.save(path)
     args = build_parser().parse_args(["run", "--config", str(path), "--out", "x"])
     assert load_config(args) == q and args.out == Path("x")
+
+
+def test_set_overrides_a_config_field_after_the_preset():
+    args = build_parser().parse_args(["train", "--preset", "quick", "--set",
+                                      "model.contact_grad=stop", "--set",
+                                      "train.loss_weights.contact=0.5", "--steps", "9"])
+    cfg = load_config(args)
+    q = preset("quick")
+    assert cfg.model.contact_grad == "stop" and cfg.train.loss_weights.contact == 0.5
+    assert cfg.train.steps == 9 and cfg.data == q.data and cfg.model.latent_dim == q.model.latent_dim
+
+
+@pytest.mark.parametrize("cmd", ["train", "run"])
+@pytest.mark.parametrize("setting, match", [
+    ("model.contact_gradient=stop", "model has no field 'contact_gradient'"),
+    ("model.contact_grad=maybe", "contact_grad='maybe' is invalid"),
+    ("train.steps", "expected PATH=VALUE"),
+])
+def test_bad_set_fails_in_one_line(capsys, cmd, setting, match):
+    args = build_parser().parse_args([cmd, "--set", setting])
+    assert (train_command(args) if cmd == "train" else run_command(args)) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "--set" in err and match in err, err
