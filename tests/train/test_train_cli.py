@@ -80,7 +80,8 @@ def test_set_overrides_a_config_field_after_the_preset():
     cfg = load_config(args)
     q = preset("quick")
     assert cfg.model.contact_grad == "stop" and cfg.train.loss_weights.contact == 0.5
-    assert cfg.train.steps == 9 and cfg.data == q.data and cfg.model.latent_dim == q.model.latent_dim
+    assert cfg.train.steps == 9 and cfg.data == q.data
+    assert cfg.model.latent_dim == q.model.latent_dim
 
 
 @pytest.mark.parametrize("cmd", ["train", "run"])
