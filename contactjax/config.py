@@ -576,11 +576,12 @@ def _quick() -> Config:
 def _paper() -> Config:
     # Sized for the 30-minute goal on one GPU from measured step times (benchmarks/RESULTS.md):
     # decoding all 41 window times costs ~4x the flops of every 8th (the decoder is ~8x the
-    # encoder per time). The residual model trains at 64.0 ms per step on an H100 (its first
-    # 7000 steps: 8.5 min with compile and evaluations), so 16000 steps project to ~19 min.
-    # Convergence is not yet measured. The held-out set is 256 trajectories (one chunk, ~6%
-    # more simulation) and 8 batches: 8 trajectories (the default) were too few to judge it,
-    # their held-out terms moved by 5-30% between evaluations.
+    # encoder per time). The residual model trains at 64-64.5 ms per step on an H100 (its first
+    # 13600 steps: 17.4 min with compiles and evaluations). Its model terms converged by step
+    # 8000; the contact classifier's held-out cross-entropy rises from there on (over-fitting,
+    # benchmarks/RESULTS.md). The held-out set is 256 trajectories (one chunk, ~6% more
+    # simulation) and 8 batches: 8 trajectories (the default) were too few to judge it, their
+    # held-out terms moved by 5-30% between evaluations.
     return Config(
         data=DataConfig(n_traj=4096, n_frames=100, K=3, H=40, batch_size=256, shard_traj=256,
                         eval_traj=256),
