@@ -42,7 +42,8 @@ from typing import Any
 
 import numpy as np
 
-from contactjax.config import Config, LossWeights
+from contactjax.config import LossWeights
+from contactjax.train import checkpoint as ckpt
 from contactjax.train.engine import read_metrics
 
 TERMS = ("loss", "dynamics", "mask_m", "mask_e", "flow_m", "flow_e", "contact")
@@ -76,8 +77,8 @@ def wall_clock(records: Sequence[dict[str, Any]]) -> tuple[np.ndarray, np.ndarra
 
 def _model_weights(run_dir: Path) -> dict[str, float]:
     """The run's loss weights of MODEL_TERMS (from config.json; 1 when there is none)."""
-    path = run_dir / "config.json"
-    w = Config.load(path).train.loss_weights if path.exists() else LossWeights()
+    has = (run_dir / ckpt.CONFIG_FILE).exists()
+    w = ckpt.read_config(run_dir).train.loss_weights if has else LossWeights()
     return {k: float(getattr(w, k)) for k in MODEL_TERMS}
 
 
@@ -126,7 +127,7 @@ def run_convergence(run_dir: str | Path, tol: float = 0.02,
       FileNotFoundError: no metrics.jsonl in run_dir.
       ValueError: it holds no eval records.
     """
-    path = Path(run_dir) / "metrics.jsonl"
+    path = Path(run_dir) / ckpt.METRICS_FILE
     if not path.exists():
         raise FileNotFoundError(f"run_dir: no metrics.jsonl in {run_dir}")
     records = read_metrics(path, None)
