@@ -77,6 +77,9 @@ def add_evaluate_arguments(parser: argparse.ArgumentParser) -> argparse.Argument
                              f"(default: all)")
     parser.add_argument("--edmd-dictionary", choices=("poly", "rbf"), default=d.edmd_dictionary,
                         help=f"eDMDc dictionary (default {d.edmd_dictionary})")
+    parser.add_argument("--checkpoint", choices=("latest", "best"), default="latest",
+                        help="evaluate each run's latest checkpoint or its best (the lowest "
+                             "held-out loss during training, best.ckpt)")
     parser.add_argument("--no-ood", action="store_true", help="skip the out-of-distribution split")
     parser.add_argument("--ood-size", type=_pair, default=o.size_range,
                         help=f"OOD object size range LO,HI in m (default {o.size_range})")
@@ -122,7 +125,7 @@ def evaluate_command(args: argparse.Namespace) -> int:
     dirs = expand_run_dirs(args.run_dirs)
     out = args.out if args.out is not None else Path(args.run_dirs[0]) / "evaluation"
     paths = evaluate_runs(dirs, ecfg, out, progress=not args.no_progress,
-                          resume=not args.fresh)
+                          resume=not args.fresh, checkpoint=args.checkpoint)
     import json
 
     targets = json.loads(Path(paths["json"]).read_text())["targets"]

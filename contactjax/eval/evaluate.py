@@ -270,6 +270,7 @@ class LoadedRun:
     spec: Any
     params: PyTree
     step: int
+    checkpoint: str = "latest"  # which of the run's checkpoints: "latest" or "best"
 
     @property
     def kind(self) -> str:
@@ -280,12 +281,19 @@ class LoadedRun:
         return self.config.train.seed
 
 
-def load_run(run_dir: str | Path, name: str | None = None) -> LoadedRun:
+def load_run(run_dir: str | Path, name: str | None = None,
+             checkpoint: str = "latest") -> LoadedRun:
     """Loads a run directory through the public API (`contactjax.load`) plus its config.
 
+    Args:
+      run_dir: a run directory of `contactjax train`.
+      name: the run's name in reports (default: the directory's name).
+      checkpoint: "latest" (checkpoint.ckpt) or "best" (best.ckpt, the lowest held-out loss).
+
     Raises:
-      FileNotFoundError: if the directory has no config.json or checkpoint.
-      ValueError: a checkpoint that does not match its config (see `contactjax.load`).
+      FileNotFoundError: if the directory has no config.json or no such checkpoint.
+      ValueError: a checkpoint that does not match its config (see `contactjax.load`), or an
+        unknown `checkpoint`.
     """
     from contactjax.model.api import load
     from contactjax.nn import serialize
@@ -295,10 +303,11 @@ def load_run(run_dir: str | Path, name: str | None = None) -> LoadedRun:
     if not (path / "config.json").exists():
         raise FileNotFoundError(f"{path}: not a run directory (no config.json); expected the "
                                 f"output of `contactjax train`")
-    model = load(path)
-    meta = serialize.load_metadata(checkpoint_path(path))
+    model = load(path, checkpoint)
+    meta = serialize.load_metadata(checkpoint_path(path, checkpoint))
     return LoadedRun(name=name or path.name, path=path, config=read_config(path),
-                     spec=model.spec, params=model.params, step=int(meta.get("step", -1)))
+                     spec=model.spec, params=model.params, step=int(meta.get("step", -1)),
+                     checkpoint=checkpoint)
 
 
 def expand_run_dirs(paths: Iterable[str | Path]) -> list[Path]:
@@ -609,7 +618,8 @@ def evaluate_run(run: LoadedRun, ecfg: EvalConfig, fit_ws: WindowSet,
     if run.kind == "residual" and ecfg.hard_gate:
         variants.append((f"{run.kind} (hard gate)", True))
     result: dict[str, Any] = {"run": run.name, "kind": run.kind, "seed": run.seed,
-                              "step": run.step, "path": str(run.path),
+                              "step": run.step, "checkpoint": run.checkpoint,
+                              "path": str(run.path),
                               "horizons_s": (np.arange(h + 1) * s * cfg.sim.frame_dt).tolist(),
                               "splits": {}}
     for split, ws in split_ws.items():
@@ -688,7 +698,8 @@ def _result_paths(out: Path, run: LoadedRun) -> tuple[Path, Path]:
 def _result_key(run: LoadedRun, ecfg: EvalConfig) -> dict[str, Any]:
     """What a stored per-run result must match to be reused."""
     return json.loads(json.dumps({"version": _RESULT_VERSION, "path": str(run.path.resolve()),
-                                  "step": run.step, "eval": dataclasses.asdict(ecfg)},
+                                  "checkpoint": run.checkpoint, "step": run.step,
+                                  "eval": dataclasses.asdict(ecfg)},
                                  default=str))
 
 
@@ -731,7 +742,7 @@ def _load_run_result(out: Path, run: LoadedRun, ecfg: EvalConfig) -> dict[str, A
 
 def evaluate_runs(run_dirs: Sequence[str | Path], ecfg: EvalConfig, out_dir: str | Path, *,
                   progress: bool = True, meta: dict[str, Any] | None = None,
-                  resume: bool = True) -> dict[str, Any]:
+                  resume: bool = True, checkpoint: str = "latest") -> dict[str, Any]:
     """Evaluates runs and writes report.md, results.json, plots/ and videos/ into out_dir.
 
     Each run's result is stored in out_dir/per_run/ as soon as it is computed; with `resume`,
@@ -745,6 +756,7 @@ def evaluate_runs(run_dirs: Sequence[str | Path], ecfg: EvalConfig, out_dir: str
       progress: show a tqdm progress bar (one tick per evaluated batch).
       meta: extra facts for the report header.
       resume: reuse stored per-run results (False: evaluate every run again).
+      checkpoint: evaluate each run's "latest" or "best" (lowest held-out loss) checkpoint.
 
     Returns:
       the `report.write_report` paths plus "runs": the per-run results.
@@ -758,7 +770,7 @@ def evaluate_runs(run_dirs: Sequence[str | Path], ecfg: EvalConfig, out_dir: str
 
     dirs = expand_run_dirs(run_dirs)
     names = _unique_names(dirs)
-    runs = [load_run(d, n) for d, n in zip(dirs, names, strict=True)]
+    runs = [load_run(d, n, checkpoint) for d, n in zip(dirs, names, strict=True)]
     n_split = 1 + (ecfg.ood is not None)
     total = len(runs) * n_split * math.ceil(ecfg.n_traj * ecfg.starts_per_traj /
                                             ecfg.batch_size)
@@ -789,8 +801,8 @@ def evaluate_runs(run_dirs: Sequence[str | Path], ecfg: EvalConfig, out_dir: str
         videos.append(rp.write_video(out / "videos" / f"rollout_{res['kind']}.gif", frames))
     for res in results:
         res.pop("_video", None)
-    info = {"runs": ", ".join(f"{r.name} ({r.kind}, seed {r.seed}, step {r.step})"
-                              for r in runs),
+    info = {"runs": ", ".join(f"{r.name} ({r.kind}, seed {r.seed}, {r.checkpoint} "
+                              f"checkpoint: step {r.step})" for r in runs),
             "horizon": f"{results[0]['horizons_s'][-1]:.3g} s in "
                        f"{len(results[0]['horizons_s']) - 1} window intervals",
             "held-out windows per split": ecfg.n_traj * ecfg.starts_per_traj,

@@ -28,6 +28,8 @@ Checkpoint layout read by `load(run_dir)` (written by contactjax.train, or by `s
     run_dir/checkpoint.ckpt   contactjax.nn.serialize file whose tree has the key "params":
                               {"autoencoder": {...}, "dynamics": {...}} as `init_params` makes
                               (other keys, e.g. the optimizer state, are ignored)
+    run_dir/best.ckpt         the same, at the evaluation with the lowest held-out loss
+                              (written by contactjax.train; `load(run_dir, "best")`)
 """
 
 from __future__ import annotations
@@ -51,6 +53,15 @@ from contactjax.nn import serialize
 
 CONFIG_FILE = "config.json"
 CHECKPOINT_FILE = "checkpoint.ckpt"
+BEST_FILE = "best.ckpt"
+CHECKPOINTS = {"latest": CHECKPOINT_FILE, "best": BEST_FILE}
+
+
+def checkpoint_file(which: str) -> str:
+    """The file name of a run's "latest" or "best" (lowest held-out loss) checkpoint."""
+    if which not in CHECKPOINTS:
+        raise ValueError(f"which: expected one of {sorted(CHECKPOINTS)}, got {which!r}")
+    return CHECKPOINTS[which]
 
 
 @jax.tree_util.register_dataclass
@@ -143,30 +154,39 @@ def save(model: Model, run_dir: str | Path, config: Config) -> Path:
                           {"model_kind": config.model.kind})
 
 
-def load(run_dir: str | Path) -> Model:
+def load(run_dir: str | Path, which: str = "latest") -> Model:
     """Loads a run directory's model (layout in the module docstring).
+
+    Args:
+      run_dir: the directory `contactjax train` (or `save`) wrote.
+      which: "latest" (checkpoint.ckpt) or "best" (best.ckpt: the parameters at the
+        evaluation with the lowest weighted held-out loss).
 
     Returns:
       Model with float32 device arrays.
 
     Raises:
-      FileNotFoundError: no config.json or checkpoint.ckpt in run_dir.
-      ValueError: the checkpoint's parameters do not match the config's model (missing leaf,
-        wrong shape or dtype), or the checkpoint is corrupt (contactjax.nn.CheckpointError).
+      FileNotFoundError: no config.json or no such checkpoint in run_dir.
+      ValueError: an unknown `which`; the checkpoint's parameters do not match the config's
+        model (missing leaf, wrong shape or dtype), or the checkpoint is corrupt
+        (contactjax.nn.CheckpointError).
     """
     run_dir = Path(run_dir)
-    for f in (CONFIG_FILE, CHECKPOINT_FILE):
+    name = checkpoint_file(which)
+    for f in (CONFIG_FILE, name):
         if not (run_dir / f).is_file():
-            raise FileNotFoundError(f"load: {run_dir / f} does not exist; a run directory "
-                                    f"holds {CONFIG_FILE} and {CHECKPOINT_FILE}")
+            why = (" (it is written at the first held-out evaluation)" if f == BEST_FILE
+                   else "")
+            raise FileNotFoundError(f"load: {run_dir / f} does not exist{why}; a run directory "
+                                    f"holds {CONFIG_FILE} and {name}")
     config = Config.load(run_dir / CONFIG_FILE)
     spec = ModelSpec.from_config(config)
     template = jax.eval_shape(lambda k: _m.init_params(k, spec), jax.random.PRNGKey(0))
-    tree, _ = serialize.load(run_dir / CHECKPOINT_FILE)
+    tree, _ = serialize.load(run_dir / name)
     if not isinstance(tree, dict) or "params" not in tree:
-        raise ValueError(f"load: {run_dir / CHECKPOINT_FILE} has no 'params' entry; top-level "
+        raise ValueError(f"load: {run_dir / name} has no 'params' entry; top-level "
                          f"keys: {sorted(tree) if isinstance(tree, dict) else type(tree)}")
-    params = _fill(template, tree["params"], str(run_dir / CHECKPOINT_FILE))
+    params = _fill(template, tree["params"], str(run_dir / name))
     return Model(params=params, spec=spec)
 
 
@@ -448,6 +468,7 @@ def param_counts(model_or_config: Model | Config) -> dict[str, int]:
     return out
 
 
-__all__ = ["CHECKPOINT_FILE", "CONFIG_FILE", "Decoded", "Model", "Prediction", "Rollout",
-           "contact_probability", "decode", "encode", "init_model", "load", "param_counts",
-           "predict", "rollout", "save", "split_state"]
+__all__ = ["BEST_FILE", "CHECKPOINTS", "CHECKPOINT_FILE", "CONFIG_FILE", "Decoded", "Model",
+           "Prediction", "Rollout", "checkpoint_file", "contact_probability", "decode",
+           "encode", "init_model", "load", "param_counts", "predict", "rollout", "save",
+           "split_state"]

@@ -1,9 +1,12 @@
-"""The run directory: config.json, checkpoint.ckpt, metrics.jsonl.
+"""The run directory: config.json, checkpoint.ckpt, best.ckpt, metrics.jsonl.
 
     run_dir/
       config.json        the full `Config` of the run (contactjax.config JSON)
       checkpoint.ckpt    the latest good `TrainState` (contactjax.nn.serialize format); its
                          metadata: {"step", "config" (JSON text), "model_kind", "status"}
+      best.ckpt          the `TrainState` at the evaluation with the lowest weighted held-out
+                         loss so far; metadata as above plus "eval_loss" and "heldout" (the
+                         held-out set's settings, `HELDOUT_FIELDS`, that loss was measured on)
       metrics.jsonl      one JSON object per line: {"kind": "train" | "eval" | "event", "step"}
       report.md / *.png  (the main job only)
 
@@ -28,15 +31,15 @@ import numpy as np
 from contactjax._files import atomic_write_text
 from contactjax._types import PyTree
 from contactjax.config import Config
+from contactjax.model.api import BEST_FILE, CHECKPOINT_FILE, CONFIG_FILE, checkpoint_file
 from contactjax.nn import serialize
 
-CONFIG_FILE = "config.json"
-CHECKPOINT_FILE = "checkpoint.ckpt"
 METRICS_FILE = "metrics.jsonl"
 
 
-def checkpoint_path(run_dir: str | Path) -> Path:
-    return Path(run_dir) / CHECKPOINT_FILE
+def checkpoint_path(run_dir: str | Path, which: str = "latest") -> Path:
+    """run_dir/checkpoint.ckpt ("latest") or run_dir/best.ckpt ("best")."""
+    return Path(run_dir) / checkpoint_file(which)
 
 
 def _all_finite(tree: PyTree) -> bool:
@@ -48,8 +51,9 @@ def _all_finite(tree: PyTree) -> bool:
 
 
 def save_checkpoint(run_dir: str | Path, state: PyTree, config: Config,
-                    status: str = "running") -> Path:
-    """Writes `state` (one run's TrainState, host or device arrays) to run_dir/checkpoint.ckpt.
+                    status: str = "running", *, eval_loss: float | None = None) -> Path:
+    """Writes `state` (one run's TrainState, host or device arrays) to run_dir/checkpoint.ckpt,
+    or, given the held-out `eval_loss` it reached, to run_dir/best.ckpt.
 
     Raises:
       ValueError: if the state's parameters or optimizer state are not finite (a diverged state
@@ -60,18 +64,40 @@ def save_checkpoint(run_dir: str | Path, state: PyTree, config: Config,
                          f"(the last good checkpoint is kept)")
     meta = {"step": int(np.asarray(state.step)), "config": config.to_json(),
             "model_kind": config.model.kind, "status": status}
-    return serialize.save(checkpoint_path(run_dir), state, meta)
+    if eval_loss is None:
+        return serialize.save(checkpoint_path(run_dir), state, meta)
+    meta.update(eval_loss=float(eval_loss), heldout=heldout_settings(config))
+    return serialize.save(checkpoint_path(run_dir, "best"), state, meta)
 
 
-def load_checkpoint(run_dir: str | Path, template: PyTree | None = None) -> tuple[PyTree, dict]:
-    """(state, metadata) from run_dir/checkpoint.ckpt; with a template, its exact structure.
+def best_loss_to_beat(run_dir: str | Path, step: int, config: Config) -> float:
+    """The held-out loss a run resumed at `step` must beat to replace its best.ckpt.
+
+    inf (the next evaluation writes a new best.ckpt) when there is none, when it was written
+    past `step` (after the checkpoint the run resumes from: that evaluation is run again), or
+    when it was measured on another held-out set.
+    """
+    path = checkpoint_path(run_dir, "best")
+    if not path.exists():
+        return float("inf")
+    meta = serialize.load_metadata(path)
+    if (meta.get("step", step + 1) > step or "eval_loss" not in meta
+            or meta.get("heldout") != heldout_settings(config)):
+        return float("inf")
+    return float(meta["eval_loss"])
+
+
+def load_checkpoint(run_dir: str | Path, template: PyTree | None = None,
+                    which: str = "latest") -> tuple[PyTree, dict]:
+    """(state, metadata) from run_dir/checkpoint.ckpt (or best.ckpt for which="best"); with a
+    template, its exact structure.
 
     Raises:
       FileNotFoundError: no checkpoint there.
       contactjax.nn.CheckpointError (ValueError): a corrupt file or one that does not match
         the template (e.g. another model size).
     """
-    return serialize.load(checkpoint_path(run_dir), template)
+    return serialize.load(checkpoint_path(run_dir, which), template)
 
 
 def write_config(run_dir: str | Path, config: Config) -> Path:
@@ -112,6 +138,11 @@ def shapes_differ(a: Config, b: Config) -> list[str]:
     return out
 
 
+def heldout_settings(config: Config) -> dict[str, Any]:
+    """{"stage.field": value} of the settings that pick the held-out set."""
+    return {f"{stage}.{k}": getattr(getattr(config, stage), k) for stage, k in HELDOUT_FIELDS}
+
+
 def heldout_changes(a: Config, b: Config) -> dict[str, list[Any]]:
     """{"stage.field": [old, new]} for the held-out set's settings that differ from a to b."""
     return {f"{stage}.{k}": [getattr(getattr(a, stage), k), getattr(getattr(b, stage), k)]
@@ -123,6 +154,6 @@ def describe(meta: dict[str, Any]) -> str:
     return f"step {meta.get('step')} ({meta.get('model_kind')}, {meta.get('status')})"
 
 
-__all__ = ["CHECKPOINT_FILE", "CONFIG_FILE", "METRICS_FILE", "checkpoint_path",
-           "heldout_changes", "load_checkpoint", "read_config", "save_checkpoint",
-           "shapes_differ", "write_config"]
+__all__ = ["BEST_FILE", "CHECKPOINT_FILE", "CONFIG_FILE", "METRICS_FILE", "best_loss_to_beat",
+           "checkpoint_path", "heldout_changes", "heldout_settings", "load_checkpoint",
+           "read_config", "save_checkpoint", "shapes_differ", "write_config"]

@@ -167,10 +167,19 @@ def _error(cmd: str, message: str) -> int:
 
 
 def _summarise(results: Any) -> int:
+    from contactjax.nn import serialize
+    from contactjax.train.checkpoint import checkpoint_path
+
     code = EXIT_OK
     for r in results:
+        best = checkpoint_path(r.run_dir, "best")
+        if best.exists():
+            m = serialize.load_metadata(best)
+            best_text = f"; best held-out loss {m['eval_loss']:.4g} at step {m['step']} ({best})"
+        else:
+            best_text = ""
         print(f"{r.run_dir}: {r.status} at step {r.step}"
-              + (f" ({r.message})" if r.message and r.status != "finished" else ""))
+              + (f" ({r.message})" if r.message and r.status != "finished" else "") + best_text)
         if r.status == "diverged":
             code = EXIT_DIVERGED
     return code

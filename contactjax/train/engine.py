@@ -416,6 +416,8 @@ def _stack_xs(batches: list[Any], n: int) -> Any:
 def fit(task: Task, optimizer: Any, state: TrainState, data: Any, *, run_dirs: Sequence[Path],
         total_steps: int, steps_per_call: int, checkpoint_every: int, eval_every: int,
         save_checkpoint: Callable[[Path, TrainState], None], eval_data: Any = None,
+        save_best: Callable[[Path, TrainState, float], None] | None = None,
+        best_loss: Sequence[float] | None = None,
         stream: Callable[[int], Iterator[Any]] | None = None, sweep: bool = False,
         max_streak: int = 20, progress: bool = True,
         callback: Callable[[dict[str, Any]], None] | None = None,
@@ -435,6 +437,11 @@ def fit(task: Task, optimizer: Any, state: TrainState, data: Any, *, run_dirs: S
       save_checkpoint: writes one run's state (the caller owns the file format).
       eval_data: held-out data for `make_eval(task)`, evaluated every `eval_every` steps and at
         the end; None: no evaluation.
+      save_best: `save_best(run_dir, host_state, loss)` is called when an evaluation's weighted
+        held-out loss is finite and below that run's best so far (and the run is neither
+        diverged nor inside a streak of skipped steps); None: keep no best state.
+      best_loss: each run's best held-out loss so far (default inf: the first evaluation is
+        the best), e.g. from the best state a resumed run kept.
       stream: for host-streamed data, `stream(step)` yields batches from that step on
         (deterministic in `step`, so resume is exact); None: on-device sampling from `data`.
       sweep: vmap over the runs' leading axis.
@@ -503,6 +510,9 @@ def fit(task: Task, optimizer: Any, state: TrainState, data: Any, *, run_dirs: S
     step = int(np.asarray(state.step).reshape(-1)[0])
     results = [RunResult(d, "running", step) for d in run_dirs]
     alive = [True] * n_runs
+    best = [math.inf] * n_runs if best_loss is None else [float(b) for b in best_loss]
+    if len(best) != n_runs:
+        raise ValueError(f"best_loss: expected one value per run ({n_runs}), got {len(best)}")
     it = stream(step) if stream is not None else None
 
     def next_xs():
@@ -527,12 +537,24 @@ def fit(task: Task, optimizer: Any, state: TrainState, data: Any, *, run_dirs: S
     def run_eval(at_step):
         terms = to_host(eval_jit(state.params, eval_data))
         weights = to_host(state.weights)
+        streaks = np.asarray(to_host(state.streak)).reshape(-1)
+        improved = []
         for i in range(n_runs):
             rec = {"kind": "eval", "step": at_step}
             rec.update({k: per_run(v, i) for k, v in terms.items()})
             rec["loss"] = sum(float(per_run(weights[k], i)) * float(per_run(terms[k], i))
                               for k in task.term_names if k in terms)
             logs[i].write(rec)
+            if alive[i] and streaks[i] == 0 and math.isfinite(rec["loss"]) and (
+                    rec["loss"] < best[i]):
+                best[i] = rec["loss"]
+                improved.append(i)
+        if save_best is not None and improved and parallel.is_primary():
+            host_state = to_host(state)
+            for i in improved:
+                save_best(run_dirs[i], per_run(host_state, i), best[i])
+                logs[i].write({"kind": "event", "step": at_step, "event": "best",
+                               "loss": best[i]})
         return terms
 
     if step >= total_steps:

@@ -9,6 +9,10 @@ count, the eval/checkpoint cadence and the held-out set's size may differ:
 past the checkpoint's step are dropped from metrics.jsonl so the log reads as one run. Data for
 step s are drawn with fold_in(key, s), so a resumed run repeats exactly what an uninterrupted run
 does from that step (bitwise on CPU).
+
+Best state: every evaluation whose weighted held-out loss beats the run's best so far writes the
+state to best.ckpt (`contactjax.load(run_dir, "best")`), because a term that over-fits can make
+the last state worse on held-out data than an earlier one.
 """
 
 from __future__ import annotations
@@ -174,10 +178,14 @@ def train_task(task: Task, configs: Sequence[Config], run_dirs: Sequence[str | P
         start = steps.pop()
         for d in run_dirs:
             engine.MetricsLog(d / ckpt.METRICS_FILE).truncate_after(start)
+        best = [ckpt.best_loss_to_beat(d, start, c)
+                for d, c in zip(run_dirs, configs, strict=True)]
     else:
         state, start = fresh_state(task, optimizer, configs, sweep), 0
         for d in run_dirs:
             (d / ckpt.METRICS_FILE).unlink(missing_ok=True)
+            ckpt.checkpoint_path(d, "best").unlink(missing_ok=True)  # another run's best
+        best = None
     for d, c, changed in zip(run_dirs, configs, changes, strict=True):
         ckpt.write_config(d, c)
         log = engine.MetricsLog(d / ckpt.METRICS_FILE)
@@ -189,14 +197,15 @@ def train_task(task: Task, configs: Sequence[Config], run_dirs: Sequence[str | P
                        "data_s": float(data_s)})
     by_dir = {d: c for d, c in zip(run_dirs, configs, strict=True)}
 
-    def save(run_dir: Path, host_state: TrainState) -> None:
+    def save(run_dir: Path, host_state: TrainState, eval_loss: float | None = None) -> None:
         status = "finished" if int(host_state.step) >= tc.steps else "running"
-        ckpt.save_checkpoint(run_dir, host_state, by_dir[run_dir], status)
+        ckpt.save_checkpoint(run_dir, host_state, by_dir[run_dir], status, eval_loss=eval_loss)
 
     return engine.fit(
         task, optimizer, state, data, run_dirs=run_dirs, total_steps=tc.steps,
         steps_per_call=tc.steps_per_call, checkpoint_every=tc.checkpoint_every,
-        eval_every=tc.eval_every, save_checkpoint=save, eval_data=eval_data, stream=stream,
+        eval_every=tc.eval_every, save_checkpoint=save, eval_data=eval_data, save_best=save,
+        best_loss=best, stream=stream,
         sweep=sweep, max_streak=tc.nan_patience, progress=progress, callback=callback, stop=stop,
         fuse=fuse, mesh=mesh, sweep_vmap=sweep_vmap)
 
@@ -336,7 +345,8 @@ class TrainResult:
 def train(config: Config, run_dir: str | Path, *, pools: tuple[Any, Any] | None = None,
           data_dir: str | Path | None = None, stream: bool = False, resume: bool = True,
           progress: bool = True, stop: StopFlag | None = None) -> TrainResult:
-    """Trains the model of `config` into `run_dir` (config.json, checkpoint.ckpt, metrics.jsonl).
+    """Trains the model of `config` into `run_dir` (config.json, checkpoint.ckpt, best.ckpt,
+    metrics.jsonl).
 
     Args:
       config: the run (ModelConfig.kind picks the residual model or the black box).

@@ -102,6 +102,26 @@ def test_load_run_restores_parameters(runs):
     assert jax.tree.structure(run.params) == jax.tree.structure(params)
 
 
+def test_load_run_reads_the_best_checkpoint_on_request(runs, tmp_path):
+    from contactjax.train.checkpoint import read_config, save_checkpoint, write_config
+
+    src, params = runs[1][0]
+    cfg = read_config(src)
+    write_config(tmp_path, cfg)
+    save_checkpoint(tmp_path, _State(params, {}, jnp.asarray(7)), cfg)
+    with pytest.raises(FileNotFoundError, match="best.ckpt does not exist"):
+        ev.load_run(tmp_path, checkpoint="best")
+    doubled = jax.tree.map(lambda a: 2 * a, params)
+    save_checkpoint(tmp_path, _State(doubled, {}, jnp.asarray(5)), cfg, eval_loss=0.25)
+    best = ev.load_run(tmp_path, checkpoint="best")
+    assert best.step == 5 and best.checkpoint == "best"
+    assert all(jax.tree.leaves(jax.tree.map(lambda a, b: bool(np.array_equal(a, b)),
+                                            best.params, doubled)))
+    assert ev.load_run(tmp_path).step == 7  # "latest" is untouched
+    with pytest.raises(ValueError, match="which: expected one of"):
+        ev.load_run(tmp_path, checkpoint="last")
+
+
 def test_metrics_against_an_independent_recomputation(results):
     run, res = results[0][0]
     splits = results[1]

@@ -226,3 +226,77 @@ def test_resume_may_change_the_heldout_set_and_logs_it(uninterrupted, task, data
     train_task(task, [new], [d], data=data, progress=False)
     assert sum(r["event"] == "heldout_changed"
                for r in read_metrics(d / ckpt.METRICS_FILE, "event")) == 1
+
+
+# ---------------------------------------------------------------------------- best.ckpt
+
+
+def _shifted_eval():
+    """Held-out targets at 0.8x the training ones: the held-out loss falls, then wobbles as
+    the fit converges to the training target, so the best evaluation is not the first."""
+    ev = eval_data()
+    return {"x": ev["x"], "y": 0.8 * ev["y"]}
+
+
+def _best_cfg():
+    return config(eval_every=10, checkpoint_every=30)
+
+
+@pytest.fixture(scope="module")
+def overfit(tmp_path_factory, task, data):
+    d = tmp_path_factory.mktemp("best")
+    train_task(task, [_best_cfg()], [d], data=data, eval_data=_shifted_eval(), progress=False)
+    return d
+
+
+def test_best_checkpoint_is_the_state_at_the_lowest_heldout_loss(overfit, task):
+    evals = read_metrics(overfit / ckpt.METRICS_FILE, "eval")
+    losses = [r["loss"] for r in evals]
+    # A best event exactly where the running minimum strictly fell.
+    running = np.minimum.accumulate(losses)
+    expect = [r["step"] for i, r in enumerate(evals) if i == 0 or running[i] < running[i - 1]]
+    events = [r for r in read_metrics(overfit / ckpt.METRICS_FILE, "event")
+              if r["event"] == "best"]
+    assert [r["step"] for r in events] == expect and len(expect) > 1
+    tree, meta = ckpt.load_checkpoint(overfit, which="best")
+    i = int(np.argmin(losses))
+    assert meta["step"] == evals[i]["step"] and meta["eval_loss"] == losses[i]
+    assert meta["heldout"] == ckpt.heldout_settings(_best_cfg())
+    # Evaluating the kept parameters again gives the logged held-out loss (weights all 1).
+    ev = _shifted_eval()
+    again = [task.loss_terms(tree["params"], jax.tree_util.tree_map(lambda a, j=j: a[j], ev))
+             for j in range(ev["x"].shape[0])]
+    total = np.mean([float(t["mask_m"]) + float(t["dynamics"]) for t in again])
+    assert total == pytest.approx(losses[i], rel=1e-5)
+
+
+def test_best_checkpoint_survives_a_crash_and_resume_bitwise(tmp_path, task, data, overfit):
+    def crash_at_60(rec):
+        if rec["step"] == 60:
+            raise _Crash  # after the step-30 checkpoint and the evaluations up to step 50
+
+    with pytest.raises(_Crash):
+        train_task(task, [_best_cfg()], [tmp_path], data=data, eval_data=_shifted_eval(),
+                   progress=False, callback=crash_at_60)
+    crashed = serialize.load_metadata(ckpt.checkpoint_path(tmp_path, "best"))
+    assert crashed["step"] > 30  # written after the checkpoint the run resumes from
+    assert ckpt.best_loss_to_beat(tmp_path, 30, _best_cfg()) == np.inf
+    train_task(task, [_best_cfg()], [tmp_path], data=data, eval_data=_shifted_eval(),
+               progress=False)
+    a, ma = ckpt.load_checkpoint(tmp_path, which="best")
+    b, mb = ckpt.load_checkpoint(overfit, which="best")
+    assert ma["step"] == mb["step"] and ma["eval_loss"] == mb["eval_loss"]
+    for x, y in zip(_leaves(a), _leaves(b), strict=True):
+        np.testing.assert_array_equal(x, y)
+
+
+def test_best_loss_to_beat(overfit, tmp_path):
+    meta = serialize.load_metadata(ckpt.checkpoint_path(overfit, "best"))
+    cfg = _best_cfg()
+    assert ckpt.best_loss_to_beat(overfit, 60, cfg) == meta["eval_loss"]
+    assert ckpt.best_loss_to_beat(overfit, meta["step"] - 1, cfg) == np.inf
+    other = cfg.replace(train=dataclasses.replace(cfg.train, eval_batches=3))
+    assert ckpt.best_loss_to_beat(overfit, 60, other) == np.inf  # another held-out set
+    assert ckpt.best_loss_to_beat(tmp_path, 60, cfg) == np.inf  # no best.ckpt
+    with pytest.raises(ValueError, match="which: expected one of"):
+        ckpt.checkpoint_path(tmp_path, "last")
