@@ -31,6 +31,8 @@ def test_defaults_and_options():
                                       "--edmd-dictionary", "rbf"]))
     assert e.ood is None and e.baselines == () and e.edmd_dictionary == "rbf"
     assert not _parse(["r"]).fresh and _parse(["r", "--fresh"]).fresh
+    assert _parse(["r"]).checkpoint == "latest"
+    assert _parse(["r", "--checkpoint", "best"]).checkpoint == "best"
 
 
 def test_errors():
@@ -40,5 +42,7 @@ def test_errors():
         _parse(["r", "--ood-mass", "0.3"])
     with pytest.raises(ValueError, match="positive"):
         _parse(["r", "--horizon", "-1"])
+    with pytest.raises(ValueError, match="invalid choice: 'last'"):
+        _parse(["r", "--checkpoint", "last"])
     with pytest.raises(ValueError, match="friction_range"):
         eval_config_from_args(_parse(["r", "--ood-friction", "0.5,0.1"]))

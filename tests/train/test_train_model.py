@@ -66,6 +66,16 @@ def test_run_dir_layout_and_metrics(trained):
     evals = read_metrics(run_dir / "metrics.jsonl", "eval")
     assert [x["step"] for x in evals] == [40, 80]
     assert all(np.isfinite(x[k]) for x in evals for k in TERM_NAMES)
+    # best.ckpt: the evaluation with the lowest logged total, loadable through the API
+    import contactjax as cj
+
+    best_tree, best_meta = ckpt.load_checkpoint(run_dir, which="best")
+    i = int(np.argmin([x["loss"] for x in evals]))
+    assert best_meta["step"] == evals[i]["step"] and best_meta["eval_loss"] == evals[i]["loss"]
+    best_model = cj.load(run_dir, "best")
+    for a, b in zip(jax.tree_util.tree_leaves(best_model.params),
+                    jax.tree_util.tree_leaves(best_tree["params"]), strict=True):
+        np.testing.assert_array_equal(a, b)
     # the data and compile times come first and count in the run's wall clock
     events = read_metrics(run_dir / "metrics.jsonl", "event")
     assert [e["event"] for e in events[:2]] == ["data", "compiled"]
