@@ -8,11 +8,17 @@
     contactjax bench [--only sim,render,...] [--out FILE] [--size small|full]
 
 Bad arguments print one line `contactjax: error: ...` and exit with status 2; no traceback.
+
+Every command but `bench` (which measures compile times) uses JAX's persistent compilation
+cache, so a resumed or repeated command skips most XLA compiles: in $JAX_COMPILATION_CACHE_DIR
+if set, else in $CONTACTJAX_COMPILE_CACHE, else in ~/.cache/contactjax/jax;
+CONTACTJAX_COMPILE_CACHE=off turns it off.
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 from collections.abc import Sequence
 from pathlib import Path
@@ -137,11 +143,35 @@ def _cmd_bench(args) -> int:
     return 0 if not result["failed"] else 1
 
 
+def compile_cache_dir(env: dict[str, str], configured: str | None) -> str | None:
+    """Where the CLI points JAX's compilation cache (None: leave JAX as it is).
+
+    A cache JAX already has (`configured`, e.g. from JAX_COMPILATION_CACHE_DIR) is kept;
+    otherwise $CONTACTJAX_COMPILE_CACHE ("off": none) or ~/.cache/contactjax/jax.
+    """
+    if configured:
+        return None
+    choice = env.get("CONTACTJAX_COMPILE_CACHE", "")
+    if choice.lower() in ("off", "0", "none"):
+        return None
+    return choice or str(Path.home() / ".cache" / "contactjax" / "jax")
+
+
+def _use_compile_cache() -> None:
+    import jax
+
+    path = compile_cache_dir(dict(os.environ), jax.config.jax_compilation_cache_dir)
+    if path is not None:
+        jax.config.update("jax_compilation_cache_dir", path)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the `contactjax` console script; returns the exit status."""
     parser = build_parser()
     try:
         args = parser.parse_args(argv)
+        if args.command != "bench":
+            _use_compile_cache()
         if args.command == "generate":
             return _cmd_generate(args)
         if args.command == "bench":

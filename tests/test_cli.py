@@ -1,6 +1,7 @@
 """`contactjax` command line: generate writes a verified dataset; bad arguments give one line."""
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -88,3 +89,14 @@ def test_python_dash_m_runs_the_same_cli():
     bad = subprocess.run([sys.executable, "-m", "contactjax", "train", "--preset", "nope"],
                          capture_output=True, text=True, timeout=120)
     assert bad.returncode != 0 and "nope" in bad.stderr
+
+
+def test_compile_cache_dir_keeps_a_configured_cache_and_can_be_turned_off():
+    from contactjax.cli import compile_cache_dir
+
+    default = str(Path.home() / ".cache" / "contactjax" / "jax")
+    assert compile_cache_dir({}, None) == default
+    assert compile_cache_dir({"CONTACTJAX_COMPILE_CACHE": "/x/cache"}, "") == "/x/cache"
+    assert compile_cache_dir({"CONTACTJAX_COMPILE_CACHE": "/x/cache"}, "/jax/own") is None
+    for off in ("off", "OFF", "0", "none"):
+        assert compile_cache_dir({"CONTACTJAX_COMPILE_CACHE": off}, None) is None
