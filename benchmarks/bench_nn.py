@@ -16,9 +16,12 @@ are printed. Timing alternates the two in rounds (A B, B A, ...: 6 rounds at the
 `ratio` compares the best round medians, `ratio_rounds` is the mean of the per-round ratios with
 its 95% t interval [ratio_lo, ratio_hi], the noise the comparison has to beat. `gflop`,
 `hlo_mb` and `kernels` describe each compiled step (XLA's cost estimate and the number of
-kernel-launching instructions), so a gap can be traced to the program.
+kernel-launching instructions), so a gap can be traced to the program. `--guard both` adds
+our optimizer without its non-finite guard ("contactjax (no guard)", `skip_nonfinite=False`)
+to the same rounds, to see how much of a gap the guard's extra work explains.
 
     python benchmarks/bench_nn.py [--size small|full] [--out FILE] [--norm group|none|both]
+                                  [--guard on|off|both]
 """
 
 from __future__ import annotations
@@ -57,8 +60,8 @@ def _loss(pred: jax.Array, target: jax.Array) -> jax.Array:
 # ---------------------------------------------------------------------------- contactjax.nn
 
 
-def ours(norm: bool, batch: int) -> tuple[Any, Any, Any]:
-    """(step, params, opt_state) for our layers and optimizer."""
+def ours(norm: bool, batch: int, guard: bool = True) -> tuple[Any, Any, Any]:
+    """(step, params, opt_state) for our layers and optimizer (`guard`: its non-finite guard)."""
     from contactjax.nn import layers as L
     from contactjax.nn import optim as O
 
@@ -83,7 +86,7 @@ def ours(norm: bool, batch: int) -> tuple[Any, Any, Any]:
         return _loss(pred, target)
 
     opt = O.adamw(LR, weight_decay=WD, clip_norm=CLIP,
-                  schedule=O.warmup_cosine(WARMUP, TOTAL))
+                  schedule=O.warmup_cosine(WARMUP, TOTAL), skip_nonfinite=guard)
 
     def step(p, s, x, target):
         loss, g = jax.value_and_grad(loss_fn)(p, x, target)
@@ -212,7 +215,7 @@ def prepare(impl: str, build, norm: bool, batch: int) -> dict[str, Any]:
 def measure(prepared: list[dict[str, Any]], size: dict) -> list[dict[str, Any]]:
     """Times the prepared steps in rounds A B, B A, A B, ... (drift and clock warm-up hit both
     alike); each row reports the best of its round medians, and with two implementations the
-    first row gets the per-round ratios' mean and 95% t interval."""
+    rows before the last (the reference) get the per-round ratios' mean and 95% t interval."""
     for r in range(size["rounds"]):
         for item in (prepared if r % 2 == 0 else prepared[::-1]):
             t = C.time_fn(item["run"], repeats=size["repeats"], warmup=3,
@@ -238,11 +241,15 @@ def measure(prepared: list[dict[str, Any]], size: dict) -> list[dict[str, Any]]:
 def main(argv: list[str] | None = None) -> dict[str, Any]:
     p = C.parser(__doc__.splitlines()[0])
     p.add_argument("--norm", choices=("group", "none", "both"), default="both")
+    p.add_argument("--guard", choices=("on", "off", "both"), default="on",
+                   help="our optimizer with its non-finite guard, without it, or both rows")
     p.add_argument("--batch", type=int, default=None, help="override the size's batch")
     args = p.parse_args(argv)
     size = dict(SIZES[C.resolve_size(args.size)])
     batch = args.batch or size["batch"]
     norms = {"group": [True], "none": [False], "both": [True, False]}[args.norm]
+    guards = {"on": [("contactjax", True)], "off": [("contactjax (no guard)", False)],
+              "both": [("contactjax", True), ("contactjax (no guard)", False)]}[args.guard]
     notes = [f"input [{batch}, {H}, {W}, {K * C_FRAME}] float32, latents 2x{LATENT}, decoder "
              f"output [{2 * batch}, {H}, {W}, {OUT_CH}]; step = fwd + bwd + optimizer, jitted, "
              "donated; ratio = ours / flax+optax step time (< 1: ours faster), best round "
@@ -263,19 +270,22 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     with warnings.catch_warnings():
         warnings.filterwarnings("ignore", message=".*donated buffers.*")
         for norm in norms:
-            prepared = [prepare("contactjax", ours, norm, batch)]
+            prepared = [prepare(name, lambda n, b, g=g: ours(n, b, g), norm, batch)
+                        for name, g in guards]
             if have_flax:
                 prepared.append(prepare("flax+optax", flax_optax, norm, batch))
-            pair = measure(prepared, size)
-            if len(pair) == 2:
-                if pair[0]["params"] != pair[1]["params"]:
-                    notes.append(f"param counts differ: ours {pair[0]['params']}, "
-                                 f"flax {pair[1]['params']}")
-                pair[0]["ratio"] = pair[0]["step_ms"] / pair[1]["step_ms"]
-                per_round = np.divide(pair[0]["round_medians_ms"], pair[1]["round_medians_ms"])
-                ci = t_interval(per_round)
-                pair[0].update(ratio_rounds=ci.mean, ratio_lo=ci.lo, ratio_hi=ci.hi)
-            rows.extend(pair)
+            group = measure(prepared, size)
+            if have_flax:
+                ref = group[-1]
+                for row in group[:-1]:
+                    if row["params"] != ref["params"]:
+                        notes.append(f"param counts differ: {row['impl']} {row['params']}, "
+                                     f"flax {ref['params']}")
+                    row["ratio"] = row["step_ms"] / ref["step_ms"]
+                    per_round = np.divide(row["round_medians_ms"], ref["round_medians_ms"])
+                    ci = t_interval(per_round)
+                    row.update(ratio_rounds=ci.mean, ratio_lo=ci.lo, ratio_hi=ci.hi)
+            rows.extend(group)
     cols = ["impl", "norm", "batch", "params", "gflop", "hlo_mb", "kernels", "compile_s", "step_ms",
             "min_ms", "n", "samples_per_s", "ratio", "ratio_rounds", "ratio_lo", "ratio_hi",
             "final_loss"]
