@@ -26,6 +26,7 @@ to the same rounds, to see how much of a gap the guard's extra work explains.
 
 from __future__ import annotations
 
+import functools
 import re
 import sys
 import warnings
@@ -270,7 +271,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     with warnings.catch_warnings():
         warnings.filterwarnings("ignore", message=".*donated buffers.*")
         for norm in norms:
-            prepared = [prepare(name, lambda n, b, g=g: ours(n, b, g), norm, batch)
+            prepared = [prepare(name, functools.partial(ours, guard=g), norm, batch)
                         for name, g in guards]
             if have_flax:
                 prepared.append(prepare("flax+optax", flax_optax, norm, batch))

@@ -145,9 +145,8 @@ def heldout_settings(config: Config) -> dict[str, Any]:
 
 def heldout_changes(a: Config, b: Config) -> dict[str, list[Any]]:
     """{"stage.field": [old, new]} for the held-out set's settings that differ from a to b."""
-    return {f"{stage}.{k}": [getattr(getattr(a, stage), k), getattr(getattr(b, stage), k)]
-            for stage, k in HELDOUT_FIELDS
-            if getattr(getattr(a, stage), k) != getattr(getattr(b, stage), k)}
+    old, new = heldout_settings(a), heldout_settings(b)
+    return {k: [old[k], new[k]] for k in old if old[k] != new[k]}
 
 
 def describe(meta: dict[str, Any]) -> str:
