@@ -564,11 +564,20 @@ def with_overrides(cfg: Config, assignments: Sequence[str]) -> Config:
 # ---------------------------------------------------------------------------- presets
 
 
+# Both presets train the contact classifier on stop-gradient latents (contact_grad="stop"),
+# the one measured departure from the proposal's joint gradient: with it the paper preset's
+# held-out contact term stops over-fitting (0.348 at step 13000 against 0.708) and every
+# held-out model term is lower (L^d 12.7x, 3.2x relative to the latents' variance), on an
+# H100; the CPU ablation at the quick models' size agrees over 2 seeds (experiments/RESULTS.md,
+# benchmarks/RESULTS.md). ModelConfig's own defaults stay the proposal's.
+
+
 def _quick() -> Config:
     return Config(
         data=DataConfig(n_traj=32, n_frames=40, K=3, H=8, batch_size=16, shard_traj=16),
         # 32x32 keeps the main job within ~10 minutes on a 2-core CPU (64x64: ~15-19 min).
         render=RenderConfig(width=32, height=32, chunk=256),
+        model=ModelConfig(contact_grad="stop"),
         train=TrainConfig(steps=300, steps_per_call=25, eval_every=100, checkpoint_every=100),
     )
 
@@ -576,10 +585,9 @@ def _quick() -> Config:
 def _paper() -> Config:
     # Sized for the 30-minute goal on one GPU from measured step times (benchmarks/RESULTS.md):
     # decoding all 41 window times costs ~4x the flops of every 8th (the decoder is ~8x the
-    # encoder per time). The residual model trains at 64-64.5 ms per step on an H100 (its first
-    # 13600 steps: 17.4 min with compiles and evaluations). Its model terms converged by step
-    # 8000; the contact classifier's held-out cross-entropy rises from there on (over-fitting,
-    # benchmarks/RESULTS.md). The held-out set is 256 trajectories (one chunk, ~6% more
+    # encoder per time). The residual model trains at 63.4 ms per step on an H100: all 16000
+    # steps in 18.6 min with data, compile and evaluations, its held-out total converged by
+    # step 9000 (11.7 min). The held-out set is 256 trajectories (one chunk, ~6% more
     # simulation) and 8 batches: 8 trajectories (the default) were too few to judge it, their
     # held-out terms moved by 5-30% between evaluations.
     return Config(
@@ -587,7 +595,8 @@ def _paper() -> Config:
                         eval_traj=256),
         render=RenderConfig(width=64, height=64, chunk=8192),
         model=ModelConfig(latent_dim=16, enc_channels=(32, 64, 128), dec_channels=(128, 64, 32),
-                          mlp_width=128, mlp_depth=2, classifier_width=128, recon_every=8),
+                          mlp_width=128, mlp_depth=2, classifier_width=128, recon_every=8,
+                          contact_grad="stop"),
         train=TrainConfig(steps=16000, steps_per_call=100, eval_every=1000,
                           checkpoint_every=1000, eval_batches=8),
     )

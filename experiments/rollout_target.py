@@ -43,7 +43,9 @@ def base_config(size: str, steps: int | None):
 
     if size == "gpu":
         return experiment_config("gpu", steps)
-    return with_steps(preset("quick"), steps)
+    # The quick preset since moved to contact_grad="stop"; this ablation ran with the proposal's.
+    cfg = with_steps(preset("quick"), steps)
+    return dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, contact_grad="full"))
 
 
 def last_validation(run_dir: Path) -> dict[str, float]:

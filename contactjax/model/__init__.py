@@ -27,6 +27,7 @@ Design decisions (each module's docstring gives the details):
   (ModelConfig.gate_grad="full", the proposal's joint training); "stop" trains ĉ by L^c only.
 - L^c reaches the encoder by default (ModelConfig.contact_grad="full", the proposal); "stop"
   trains ĉ on stop-gradient latents, so only the reconstruction and rollout terms shape them.
+  Both presets use "stop": with "full" the classifier over-fits (experiments/RESULTS.md).
 - The black-box baseline's hidden width is chosen so that its vector field has as many
   parameters as the residual model's vector field including the classifier (within ~1%).
 """
