@@ -18,10 +18,14 @@ its 95% t interval [ratio_lo, ratio_hi], the noise the comparison has to beat. `
 `hlo_mb` and `kernels` describe each compiled step (XLA's cost estimate and the number of
 kernel-launching instructions), so a gap can be traced to the program. `--guard both` adds
 our optimizer without its non-finite guard ("contactjax (no guard)", `skip_nonfinite=False`)
-to the same rounds, to see how much of a gap the guard's extra work explains.
+to the same rounds, to see how much of a gap the guard's extra work explains. `--profile DIR`
+then traces 20 steps of each (`benchmarks/_profile.py`, traces kept in DIR) and adds per step
+the summed kernel time (`kernel_ms`), the time the device was busy (`busy_ms`) and the
+program's device span (`module_ms`), with each step's top kernels in a second table: whether a
+gap is in the kernels or between them (GPU only; a CPU trace has no device plane).
 
     python benchmarks/bench_nn.py [--size small|full] [--out FILE] [--norm group|none|both]
-                                  [--guard on|off|both]
+                                  [--guard on|off|both] [--profile DIR]
 """
 
 from __future__ import annotations
@@ -245,6 +249,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     p.add_argument("--guard", choices=("on", "off", "both"), default="on",
                    help="our optimizer with its non-finite guard, without it, or both rows")
     p.add_argument("--batch", type=int, default=None, help="override the size's batch")
+    p.add_argument("--profile", type=Path, default=None, metavar="DIR",
+                   help="trace 20 steps of each row into DIR and sum their GPU kernels")
     args = p.parse_args(argv)
     size = dict(SIZES[C.resolve_size(args.size)])
     batch = args.batch or size["batch"]
@@ -276,6 +282,9 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
             if have_flax:
                 prepared.append(prepare("flax+optax", flax_optax, norm, batch))
             group = measure(prepared, size)
+            if args.profile is not None:
+                for item, row in zip(prepared, group, strict=True):
+                    add_profile(row, item["run"], args.profile)
             if have_flax:
                 ref = group[-1]
                 for row in group[:-1]:
@@ -290,7 +299,33 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     cols = ["impl", "norm", "batch", "params", "gflop", "hlo_mb", "kernels", "compile_s", "step_ms",
             "min_ms", "n", "samples_per_s", "ratio", "ratio_rounds", "ratio_lo", "ratio_hi",
             "final_loss"]
-    return C.report("nn: autoencoder train step", rows, args.out, notes=notes, columns=cols)
+    if args.profile is not None:
+        cols += ["kernel_ms", "busy_ms", "module_ms"]
+        notes.append(f"kernel_ms / busy_ms / module_ms: per step, summed kernel time, time the "
+                     f"device ran a kernel, the program's device span ({PROFILE_STEPS} traced "
+                     f"steps; traces in {args.profile})")
+    result = C.report("nn: autoencoder train step", rows, args.out, notes=notes, columns=cols)
+    if args.profile is not None:
+        top = [{"impl": r["impl"], "norm": r["norm"], "rank": i, "kernel": k["name"][:72],
+                "per_step": k["per_step"], "ms": k["ms"], "share": k["share"]}
+               for r in rows for i, k in enumerate(r["profile"].get("top", [])[:10])]
+        if top:
+            print("\n" + C.table(top))
+    return result
+
+
+PROFILE_STEPS = 20
+
+
+def add_profile(row: dict[str, Any], run, trace_root: Path) -> None:
+    """Traces PROFILE_STEPS steps of `run` and adds their kernel summary to `row`."""
+    from benchmarks._profile import profile_steps
+
+    slug = re.sub(r"[^a-z0-9]+", "-", f"{row['impl']}-{row['norm']}".lower()).strip("-")
+    summary = profile_steps(run, trace_root / slug, PROFILE_STEPS)
+    row["profile"] = summary
+    for key in ("kernel_ms", "busy_ms", "module_ms"):
+        row[key] = summary.get(key)
 
 
 if __name__ == "__main__":

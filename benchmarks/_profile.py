@@ -1,0 +1,131 @@
+"""Where a step's device time goes: per-kernel sums from a `jax.profiler` trace.
+
+Two programs with the same kernel count and bytes can still differ in time: a library call may
+pick another algorithm, a kernel may run longer, or the device may sit idle between kernels
+(launch latency, host synchronisation). A trace of a few steps tells these apart:
+
+    summary = profile_steps(run, trace_dir, steps=20)   # run() executes one blocked step
+
+`summary` holds per step: the summed kernel time (`kernel_ms`), the time the device was busy
+with at least one kernel (`busy_ms`, the union of the kernels' intervals, so overlapping streams
+count once), the device span of the compiled program (`module_ms`, from the profiler's
+"XLA Modules" line where there is one), the kernel launches (`kernels`), and the kernels ranked
+by time (`top`). The host-side wall time of a step minus `busy_ms` is the device's idle time.
+
+Only device planes ("/device:...") are read, and of them the per-stream lines the profiler
+recorded from the driver ("Stream #..."); the lines it derives from those ("XLA Ops", "XLA
+Modules", ...) would count every kernel twice. A CPU trace has no device plane: the summary then
+says so and holds no numbers. Reads the trace with `jax.profiler.ProfileData` (no TensorBoard).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Iterable
+from pathlib import Path
+from typing import Any
+
+MODULE_LINE = "XLA Modules"
+# Lines the profiler derives from the stream lines (counting them would double-count kernels).
+DERIVED_LINES = {MODULE_LINE, "XLA Ops", "XLA TraceMe", "Steps", "Framework Ops",
+                 "Framework Name Scope", "Source code", "Launch Stats"}
+
+
+def busy_time(intervals: Iterable[tuple[float, float]]) -> float:
+    """Length of the union of [start, end) intervals (overlaps counted once)."""
+    total, cur_start, cur_end = 0.0, None, None
+    for start, end in sorted(intervals):
+        if cur_end is None or start > cur_end:
+            if cur_end is not None:
+                total += cur_end - cur_start
+            cur_start, cur_end = start, end
+        else:
+            cur_end = max(cur_end, end)
+    if cur_end is not None:
+        total += cur_end - cur_start
+    return total
+
+
+def device_events(xspace: Any) -> dict[str, list[tuple[str, float, float]]]:
+    """{device plane name: [(kernel name, start_ns, end_ns)]} of a `ProfileData`'s kernels.
+
+    Per plane, the "Stream ..." lines if it has any, else every line not in DERIVED_LINES.
+    """
+    out = {}
+    for plane in xspace.planes:
+        if not plane.name.startswith("/device:"):
+            continue
+        lines = list(plane.lines)
+        streams = [ln for ln in lines if ln.name.startswith("Stream")]
+        use = streams or [ln for ln in lines if ln.name not in DERIVED_LINES]
+        out[plane.name] = [(ev.name, float(ev.start_ns), float(ev.start_ns + ev.duration_ns))
+                           for ln in use for ev in ln.events]
+    return out
+
+
+def module_times(xspace: Any, plane_name: str) -> list[float]:
+    """Durations (ns) of the compiled programs on a device plane's "XLA Modules" line."""
+    for plane in xspace.planes:
+        if plane.name == plane_name:
+            return [float(ev.duration_ns) for ln in plane.lines if ln.name == MODULE_LINE
+                    for ev in ln.events]
+    return []
+
+
+def kernel_summary(xspace: Any, steps: int, top: int = 15) -> dict[str, Any]:
+    """Per-step kernel statistics of a trace of `steps` identical steps on one device.
+
+    Args:
+      xspace: a `jax.profiler.ProfileData`.
+      steps: how many steps the trace holds (the sums are divided by it).
+      top: how many kernels to list, by total time.
+
+    Returns:
+      {"device", "steps", "kernels", "kernel_ms", "busy_ms", "module_ms" (None without an
+      "XLA Modules" line), "top": [{"name", "per_step", "ms", "share"}]}, all per step; with no
+      device plane {"device": None, "steps", "note"}.
+    """
+    if steps < 1:
+        raise ValueError(f"steps={steps}: expected at least 1")
+    planes = {k: v for k, v in device_events(xspace).items() if v}
+    if not planes:
+        return {"device": None, "steps": steps,
+                "note": "the trace has no device plane with kernels (a CPU run?)"}
+    name = max(planes, key=lambda k: len(planes[k]))  # the device the steps ran on
+    events = planes[name]
+    total = sum(end - start for _, start, end in events)
+    by_name: dict[str, list[float]] = {}
+    for kname, start, end in events:
+        acc = by_name.setdefault(kname, [0, 0.0])
+        acc[0] += 1
+        acc[1] += end - start
+    ranked = sorted(by_name.items(), key=lambda kv: -kv[1][1])[:top]
+    modules = module_times(xspace, name)
+    return {"device": name, "steps": steps, "kernels": len(events) / steps,
+            "kernel_ms": total / steps / 1e6,
+            "busy_ms": busy_time((s, e) for _, s, e in events) / steps / 1e6,
+            "module_ms": sum(modules) / steps / 1e6 if modules else None,
+            "top": [{"name": k, "per_step": n / steps, "ms": t / steps / 1e6,
+                     "share": t / total if total else float("nan")}
+                    for k, (n, t) in ranked]}
+
+
+def profile_steps(run: Callable[[], Any], trace_dir: str | Path, steps: int = 20,
+                  top: int = 15) -> dict[str, Any]:
+    """Traces `steps` calls of `run` (each must block) and summarises their kernels.
+
+    The trace stays in `trace_dir` (TensorBoard's profile plugin or xprof can open it).
+    """
+    import jax
+    from jax.profiler import ProfileData
+
+    trace_dir = Path(trace_dir)
+    run()  # warm: no first-call work in the trace
+    with jax.profiler.trace(str(trace_dir)):
+        for _ in range(steps):
+            run()
+    files = sorted(trace_dir.rglob("*.xplane.pb"), key=lambda p: p.stat().st_mtime)
+    if not files:
+        raise RuntimeError(f"jax.profiler.trace wrote no *.xplane.pb under {trace_dir}")
+    summary = kernel_summary(ProfileData.from_file(str(files[-1])), steps, top)
+    summary["trace"] = str(files[-1])
+    return summary
