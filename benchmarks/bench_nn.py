@@ -22,7 +22,8 @@ to the same rounds, to see how much of a gap the guard's extra work explains. `-
 then traces 20 steps of each (`benchmarks/_profile.py`, traces kept in DIR) and adds per step
 the summed kernel time (`kernel_ms`), the time the device was busy (`busy_ms`) and the
 program's device span (`module_ms`), with each step's top kernels in a second table: whether a
-gap is in the kernels or between them (GPU only; a CPU trace has no device plane).
+gap is in the kernels or between them (GPU only; a CPU trace has no device plane); each
+compiled program's HLO is written beside its trace.
 
     python benchmarks/bench_nn.py [--size small|full] [--out FILE] [--norm group|none|both]
                                   [--guard on|off|both] [--profile DIR]
@@ -211,6 +212,7 @@ def prepare(impl: str, build, norm: bool, batch: int) -> dict[str, Any]:
 
     return {"impl": impl, "norm": "group" if norm else "none", "batch": batch,
             "params": n_params, "compile_s": compile_s, "run": run, "carry": carry,
+            "compiled": compiled,
             "gflop": cost.get("flops", float("nan")) / 1e9,
             "hlo_mb": cost.get("bytes accessed", float("nan")) / 1e6,
             "kernels": _kernels(compiled),
@@ -284,7 +286,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
             group = measure(prepared, size)
             if args.profile is not None:
                 for item, row in zip(prepared, group, strict=True):
-                    add_profile(row, item["run"], args.profile)
+                    add_profile(row, item, args.profile)
             if have_flax:
                 ref = group[-1]
                 for row in group[:-1]:
@@ -317,12 +319,17 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
 PROFILE_STEPS = 20
 
 
-def add_profile(row: dict[str, Any], run, trace_root: Path) -> None:
-    """Traces PROFILE_STEPS steps of `run` and adds their kernel summary to `row`."""
+def add_profile(row: dict[str, Any], item: dict[str, Any], trace_root: Path) -> None:
+    """Traces PROFILE_STEPS steps of a prepared step, adds their kernel summary to `row` and
+    writes the compiled program's HLO beside the trace (to match kernels to instructions)."""
     from benchmarks._profile import profile_steps
 
     slug = re.sub(r"[^a-z0-9]+", "-", f"{row['impl']}-{row['norm']}".lower()).strip("-")
-    summary = profile_steps(run, trace_root / slug, PROFILE_STEPS)
+    summary = profile_steps(item["run"], trace_root / slug, PROFILE_STEPS)
+    try:
+        (trace_root / f"{slug}.hlo.txt").write_text(item["compiled"].as_text())
+    except Exception as e:  # noqa: BLE001 - not every backend gives HLO text
+        summary["hlo_error"] = repr(e)
     row["profile"] = summary
     for key in ("kernel_ms", "busy_ms", "module_ms"):
         row[key] = summary.get(key)
