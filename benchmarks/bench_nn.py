@@ -57,6 +57,7 @@ OUT_CH = 3
 LR, WD, CLIP, WARMUP, TOTAL = 1e-3, 1e-4, 1.0, 100, 10_000
 SIZES = {"small": {"batch": 8, "repeats": 5, "min_time": 1.0, "rounds": 2},
          "full": {"batch": 256, "repeats": 50, "min_time": 3.0, "rounds": 6}}
+PROFILE_STEPS = 20  # traced steps per row with --profile
 
 
 def _loss(pred: jax.Array, target: jax.Array) -> jax.Array:
@@ -314,9 +315,6 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         if top:
             print("\n" + C.table(top))
     return result
-
-
-PROFILE_STEPS = 20
 
 
 def add_profile(row: dict[str, Any], item: dict[str, Any], trace_root: Path) -> None:

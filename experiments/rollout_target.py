@@ -45,7 +45,7 @@ def base_config(size: str, steps: int | None):
         return experiment_config("gpu", steps)
     # The quick preset since moved to contact_grad="stop"; this ablation ran with the proposal's.
     cfg = with_steps(preset("quick"), steps)
-    return dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, contact_grad="full"))
+    return cfg.replace(model=dataclasses.replace(cfg.model, contact_grad="full"))
 
 
 def last_validation(run_dir: Path) -> dict[str, float]:
