@@ -36,6 +36,7 @@ import numpy as np
 
 from contactjax.config import Config
 from contactjax.train import trainer
+from contactjax.train.curves import wall_clock
 from contactjax.train.engine import StopFlag, read_metrics
 
 MODEL_KINDS = ("residual", "blackbox")
@@ -188,9 +189,17 @@ def markdown_report(summary: dict[str, Any]) -> str:
              f"{cfg['render']['height']}x{cfg['render']['width']} RGB-D, K={cfg['data']['K']}, "
              f"H={cfg['data']['H']}, stride {cfg['data']['stride']}; "
              f"{cfg['train']['steps']} steps of batch {cfg['data']['batch_size']} per model.", "",
-             "## Wall time", "", "| stage | seconds |", "|---|---|"]
+             "## Wall time", "", "This process:", "", "| stage | seconds |", "|---|---|"]
     for k, v in summary["timings_s"].items():
         lines.append(f"| {k} | {v:.1f} |")
+    # A resumed job's timings above cover its last process only; the trainer's own clock
+    # covers every segment (`contactjax.train.curves.wall_clock`).
+    timed = {k: m for k, m in summary["models"].items() if m.get("train_wall_s") is not None}
+    if timed:
+        lines += ["", "Each model's training over all of its processes (the trainer's clock: "
+                  "compile and training loop; each process makes its data once, before both):",
+                  "", "| model | processes | seconds |", "|---|---|---|"]
+        lines += [f"| {k} | {m['segments']} | {m['train_wall_s']:.1f} |" for k, m in timed.items()]
     lines += ["", "## Final losses (eq. 20 terms)", "",
               "| model | split | " + " | ".join(TERM_NAMES) + " | total |",
               "|---|---|" + "---|" * (len(TERM_NAMES) + 1)]
@@ -278,9 +287,12 @@ def run(config: Config, out: str | Path, *, progress: bool = True,
         train_recs, eval_recs = read_metrics(metrics), read_metrics(metrics, "eval")
         evaluation = evaluate_params(params[kind], cfg, pools[1])
         compiled = [r for r in read_metrics(metrics, "event") if r.get("event") == "compiled"]
+        _, clock = wall_clock(read_metrics(metrics, None))  # stitched over resumed segments
         models[kind].update(final_train=_last(train_recs), final_eval=_last(eval_recs),
                             evaluation=evaluation,
                             compile_s=compiled[-1]["compile_s"] if compiled else None,
+                            segments=len(compiled),
+                            train_wall_s=float(clock[-1]) if clock.size else None,
                             windows_per_s=float(np.median([r["windows_per_s"]
                                                            for r in train_recs[1:]]))
                             if len(train_recs) > 1 else None)

@@ -39,6 +39,19 @@ def params_of(run_dir):
     return jax.tree_util.tree_leaves(state)
 
 
+def segments_seconds(run_dir):
+    """Sum over the run's processes of compile time + the last train record's loop time."""
+    total, last_wall = 0.0, 0.0
+    for line in (run_dir / "metrics.jsonl").read_text().splitlines():
+        r = json.loads(line)
+        if r.get("event") == "compiled":  # a process starts
+            total += last_wall + r["compile_s"]
+            last_wall = 0.0
+        elif r["kind"] == "train":
+            last_wall = r["wall_s"]
+    return total + last_wall
+
+
 @pytest.fixture(scope="module")
 def uninterrupted(setup, tmp_path_factory):
     cfg, pools = setup
@@ -77,7 +90,14 @@ def test_an_interrupted_job_resumes_to_the_same_models(setup, uninterrupted, tmp
         np.testing.assert_allclose(again["models"][kind]["evaluation"]["rollout_error"],
                                    ref["models"][kind]["evaluation"]["rollout_error"],
                                    rtol=1e-6)
-
+    # The report's training time spans both processes of the interrupted model.
+    assert again["models"]["residual"]["segments"] == 2
+    assert again["models"]["blackbox"]["segments"] == 1
+    for kind in main_job.MODEL_KINDS:
+        assert again["models"][kind]["train_wall_s"] == pytest.approx(
+            segments_seconds(tmp_path / kind))
+    report = (tmp_path / "report.md").read_text().splitlines()
+    assert f"| residual | 2 | {again['models']['residual']['train_wall_s']:.1f} |" in report
 
 def test_a_finished_run_in_the_output_is_not_trained_again(setup, uninterrupted, tmp_path):
     cfg, pools = setup
@@ -94,3 +114,7 @@ def test_a_finished_run_in_the_output_is_not_trained_again(setup, uninterrupted,
     ref_trains = (ref_out / "residual" / "metrics.jsonl").read_text().splitlines()
     assert len(trains) >= len(ref_trains)
     assert not [r for r in trains[len(ref_trains):] if r.get("kind") == "train"]
+    # Its report keeps the seeded run's training time, not this process's few seconds.
+    assert summary["models"]["residual"]["segments"] == 1
+    assert summary["models"]["residual"]["train_wall_s"] == pytest.approx(
+        segments_seconds(ref_out / "residual"))
