@@ -16,7 +16,9 @@ are printed. Timing alternates the two in rounds (A B, B A, ...: 6 rounds at the
 `ratio` compares the best round medians, `ratio_rounds` is the mean of the per-round ratios with
 its 95% t interval [ratio_lo, ratio_hi], the noise the comparison has to beat. `gflop`,
 `hlo_mb` and `kernels` describe each compiled step (XLA's cost estimate and the number of
-kernel-launching instructions), so a gap can be traced to the program. `--guard both` adds
+kernel-launching instructions), so a gap can be traced to the program; `leaves` and
+`dispatch_us` (the median time until the jitted call returns, before the wait for its result)
+give the host's side of a step. `--guard both` adds
 our optimizer without its non-finite guard ("contactjax (no guard)", `skip_nonfinite=False`)
 to the same rounds, to see how much of a gap the guard's extra work explains. `--profile DIR`
 then traces 20 steps of each (`benchmarks/_profile.py`, traces kept in DIR) and adds per step
@@ -34,6 +36,7 @@ from __future__ import annotations
 import functools
 import re
 import sys
+import time
 import warnings
 from pathlib import Path
 from typing import Any
@@ -206,14 +209,18 @@ def prepare(impl: str, build, norm: bool, batch: int) -> dict[str, Any]:
     compiled, compile_s = C.compile_time(jitted, params, state, x, target)
     carry = {"p": params, "s": state, "loss": None}
     cost = _cost(compiled)
+    dispatch: list[float] = []  # seconds until the call returns: the host's share of a step
 
     def run() -> None:
+        t = time.perf_counter()
         carry["p"], carry["s"], carry["loss"] = compiled(carry["p"], carry["s"], x, target)
+        dispatch.append(time.perf_counter() - t)
         C.block((carry["p"], carry["s"], carry["loss"]))
 
     return {"impl": impl, "norm": "group" if norm else "none", "batch": batch,
             "params": n_params, "compile_s": compile_s, "run": run, "carry": carry,
-            "compiled": compiled,
+            "compiled": compiled, "dispatch": dispatch,
+            "leaves": len(jax.tree_util.tree_leaves((params, state))),
             "gflop": cost.get("flops", float("nan")) / 1e9,
             "hlo_mb": cost.get("bytes accessed", float("nan")) / 1e6,
             "kernels": _kernels(compiled),
@@ -237,7 +244,8 @@ def measure(prepared: list[dict[str, Any]], size: dict) -> list[dict[str, Any]]:
         rows.append({"impl": item["impl"], "norm": item["norm"], "batch": item["batch"],
                      "params": item["params"], "compile_s": item["compile_s"],
                      "gflop": item["gflop"], "hlo_mb": item["hlo_mb"],
-                     "kernels": item["kernels"],
+                     "kernels": item["kernels"], "leaves": item["leaves"],
+                     "dispatch_us": 1e6 * float(np.median(item["dispatch"])),
                      "step_ms": 1e3 * med, "min_ms": 1e3 * min(item["mins"]), "n": item["n"],
                      # each round's median: their spread is the noise floor
                      "round_medians_ms": [1e3 * m for m in item["medians"]],
@@ -266,7 +274,9 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
              "medians; ratio_rounds [ratio_lo, ratio_hi]: mean per-round ratio, 95% t interval; "
              "gflop / hlo_mb: "
              "XLA's static cost estimate (flops, bytes accessed) of the compiled step; "
-             "kernels: instructions of its entry computation that launch a kernel"]
+             "kernels: instructions of its entry computation that launch a kernel; "
+             "leaves: arrays passed in and out per step; dispatch_us: median time until the "
+             "jitted call returns (flattening, argument handling, launch), before the wait"]
     try:
         import flax
         import optax
@@ -299,7 +309,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                     ci = t_interval(per_round)
                     row.update(ratio_rounds=ci.mean, ratio_lo=ci.lo, ratio_hi=ci.hi)
             rows.extend(group)
-    cols = ["impl", "norm", "batch", "params", "gflop", "hlo_mb", "kernels", "compile_s", "step_ms",
+    cols = ["impl", "norm", "batch", "params", "gflop", "hlo_mb", "kernels", "leaves",
+            "dispatch_us", "compile_s", "step_ms",
             "min_ms", "n", "samples_per_s", "ratio", "ratio_rounds", "ratio_lo", "ratio_hi",
             "final_loss"]
     if args.profile is not None:
