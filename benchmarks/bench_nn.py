@@ -18,14 +18,14 @@ its 95% t interval [ratio_lo, ratio_hi], the noise the comparison has to beat. `
 `hlo_mb` and `kernels` describe each compiled step (XLA's cost estimate and the number of
 kernel-launching instructions), so a gap can be traced to the program; `leaves` and
 `dispatch_us` (the median time until the jitted call returns, before the wait for its result)
-give the host's side of a step. `--guard both` adds
-our optimizer without its non-finite guard ("contactjax (no guard)", `skip_nonfinite=False`)
-to the same rounds, to see how much of a gap the guard's extra work explains. `--profile DIR`
-then traces 20 steps of each (`benchmarks/_profile.py`, traces kept in DIR) and adds per step
-the summed kernel time (`kernel_ms`), the time the device was busy (`busy_ms`) and the
-program's device span (`module_ms`), with each step's top kernels in a second table: whether a
-gap is in the kernels or between them (GPU only; a CPU trace has no device plane); each
-compiled program's HLO is written beside its trace.
+give the host's side of a step. `--guard both` adds our optimizer without its non-finite guard
+("contactjax (no guard)", `skip_nonfinite=False`) to the same rounds, to see how much of a gap
+the guard's extra work explains. `--profile DIR` then traces 20 steps of each
+(`benchmarks/_profile.py`, traces kept in DIR) and adds per step the summed kernel time
+(`kernel_ms`), the time the device was busy (`busy_ms`) and the program's device span
+(`module_ms`), with each step's top kernels in a second table: whether a gap is in the kernels
+or between them (GPU only; a CPU trace has no device plane); each compiled program's HLO is
+written beside its trace.
 
     python benchmarks/bench_nn.py [--size small|full] [--out FILE] [--norm group|none|both]
                                   [--guard on|off|both] [--profile DIR]
@@ -261,7 +261,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                    help="our optimizer with its non-finite guard, without it, or both rows")
     p.add_argument("--batch", type=int, default=None, help="override the size's batch")
     p.add_argument("--profile", type=Path, default=None, metavar="DIR",
-                   help="trace 20 steps of each row into DIR and sum their GPU kernels")
+                   help=f"trace {PROFILE_STEPS} steps of each row into DIR and sum their "
+                        "GPU kernels")
     args = p.parse_args(argv)
     size = dict(SIZES[C.resolve_size(args.size)])
     batch = args.batch or size["batch"]

@@ -283,11 +283,12 @@ def run(config: Config, out: str | Path, *, progress: bool = True,
     runs = {}
     for kind in MODEL_KINDS:
         cfg = models[kind].pop("config")
-        metrics = out / kind / "metrics.jsonl"
-        train_recs, eval_recs = read_metrics(metrics), read_metrics(metrics, "eval")
+        records = read_metrics(out / kind / "metrics.jsonl", None)
+        train_recs = [r for r in records if r.get("kind") == "train"]
+        eval_recs = [r for r in records if r.get("kind") == "eval"]
+        compiled = [r for r in records if r.get("event") == "compiled"]  # one per process
+        _, clock = wall_clock(records)  # stitched over resumed processes
         evaluation = evaluate_params(params[kind], cfg, pools[1])
-        compiled = [r for r in read_metrics(metrics, "event") if r.get("event") == "compiled"]
-        _, clock = wall_clock(read_metrics(metrics, None))  # stitched over resumed segments
         models[kind].update(final_train=_last(train_recs), final_eval=_last(eval_recs),
                             evaluation=evaluation,
                             compile_s=compiled[-1]["compile_s"] if compiled else None,
