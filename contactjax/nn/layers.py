@@ -312,21 +312,61 @@ def _transpose_geometry(in_hw: tuple[int, int], k: tuple[int, int], s: tuple[int
     return (out_hw[0], out_hw[1]), pads
 
 
+class _Phases(NamedTuple):
+    """One axis of a transposed conv split into its `s` output phases (sub-pixel form)."""
+
+    taps: tuple[tuple[int, ...], ...]  # [L][s] kernel tap of window offset l for phase r; k = 0
+    pad: tuple[int, int]               # (lo, hi) of the input; negative crops
+    n_phase: int                       # Q = ceil(H' / s) outputs per phase before the crop
+
+
+def _phases(n_in: int, n_out: int, k: int, s: int, lo: int) -> _Phases:
+    """Splits one axis of `y = conv(dilate_s(x), w, pad lo' = k-1-lo)` by output phase.
+
+    Output `y[s q + r]` sums `x[q + c_r + j] w[t_r + s j]` over j with `t_r + s j < k`, where
+    `t_r = (lo' - r) mod s` and `c_r = (r + t_r - lo') / s`: a stride-1 correlation of x itself.
+    The phases share one window `[min c_r, max(c_r + J_r - 1)]` of L input pixels, so all s of
+    them are one convolution with s times the output channels (taps outside a phase's own
+    range point at the zero tap k).
+    """
+    plo = k - 1 - lo
+    starts, lens, first = [], [], []
+    for r in range(s):
+        t = (plo - r) % s
+        starts.append((r + t - plo) // s)
+        lens.append(max(0, -(-(k - t) // s)))
+        first.append(t)
+    used = [r for r in range(s) if lens[r]]
+    cmin = min(starts[r] for r in used)
+    L = max(starts[r] + lens[r] for r in used) - cmin
+    taps = tuple(tuple(first[r] + s * (l - starts[r] + cmin)
+                       if 0 <= l - starts[r] + cmin < lens[r] else k for r in range(s))
+                 for l in range(L))
+    q = -(-n_out // s)
+    return _Phases(taps, (-cmin, q + L - 1 + cmin - n_in), q)
+
+
 def ConvTranspose2D(out_channels: int, kernel_size: int | Sequence[int] = 4, *,
                     stride: int | Sequence[int] = 2, padding: Padding = "SAME",
                     use_bias: bool = True, w_init: Initializer | str = lecun_normal,
                     b_init: Initializer = zeros, dtype: Any = jnp.float32) -> Layer:
     """Transposed 2-D convolution (upsampling), the exact adjoint of a strided `Conv2D`.
 
-    Computed as one stride-1 convolution of the `s`-dilated input with kernel
-    `w: [kh, kw, C_in, C_out]` (HWIO over this layer's own input and output; Dumoulin &
-    Visin 2016, sec. 4), as `lax.conv_transpose` and flax's ConvTranspose do. This layer is the
-    adjoint (transpose) of `Conv2D(C_in, stride, padding)` with kernel
-    `w[::-1, ::-1].swapaxes(2, 3)` acting on images of the output size `[B, H', W', C_out]`:
+    The function is that of `lax.conv_transpose` and flax's ConvTranspose: one stride-1
+    convolution of the `s`-dilated input with kernel `w: [kh, kw, C_in, C_out]` (HWIO over this
+    layer's own input and output; Dumoulin & Visin 2016, sec. 4). This layer is the adjoint
+    (transpose) of `Conv2D(C_in, stride, padding)` with kernel `w[::-1, ::-1].swapaxes(2, 3)`
+    acting on images of the output size `[B, H', W', C_out]`:
     `<Conv2D(x), y> = <x, ConvTranspose2D(y)>` (bias aside). Equivalently
     `y[s m + u - lo] += x[m] @ w[kh - 1 - u]` (PyTorch's ConvTranspose2d with a flipped kernel).
     Output size per axis: "SAME": `H' = H * s`; otherwise
     `H' = (H - 1) * s + kh - pad_lo - pad_hi` (PyTorch's output_padding=0).
+
+    It is computed in sub-pixel form: the `sh * sw` output phases are one stride-1 convolution
+    of the undilated input, with `sh * sw * C_out` channels and a window of `ceil(kh / sh)` or
+    one more taps, then interleaved. The dilated form multiplies s^2 - 1 of every s^2 inputs by
+    zero, and its kernel gradient is a convolution whose window is the whole input image,
+    which cuDNN runs slowly (`benchmarks/RESULTS.md`, twelfth session).
 
     Params: `{"w": [kh, kw, C_in, out_channels], "b": [out_channels]}`.
     Shapes: `x: [B, H, W, C_in] -> y: [B, H', W', out_channels]`.
@@ -355,16 +395,24 @@ def ConvTranspose2D(out_channels: int, kernel_size: int | Sequence[int] = 4, *,
         return (b, out_hw[0], out_hw[1], out_channels), params
 
     def apply(params: PyTree, x: Array) -> Array:
-        out_hw, pads = _transpose_geometry((x.shape[1], x.shape[2]), k, s, padding)
-        # Adjoint of y[m] = sum_i x[m s + i - lo] v[i] with v = flip(w): dilate by s, pad
-        # (k-1-lo, k-1-hi+r), correlate with w; r is the remainder the forward conv dropped.
-        # No explicit flip keeps the HLO identical to lax.conv_transpose's (fewer reverses).
-        tpads = []
-        for n_out, kk, ss, (lo, hi) in zip(out_hw, k, s, pads, strict=True):
-            r = (n_out + lo + hi - kk) % ss
-            tpads.append((kk - 1 - lo, kk - 1 - hi + r))
-        y = lax.conv_general_dilated(x, params["w"], window_strides=(1, 1),
-                                     padding=tpads, lhs_dilation=s, dimension_numbers=_NHWC)
+        bsz, h, wd, cin = x.shape
+        out_hw, pads = _transpose_geometry((h, wd), k, s, padding)
+        ph = [_phases(n, n_out, kk, ss, lo) for n, n_out, kk, ss, (lo, _)
+              in zip((h, wd), out_hw, k, s, pads, strict=True)]
+        # Kernel [L_h, L_w, C_in, s_h * s_w * C_out] from w and one zero tap per axis.
+        w = jnp.pad(params["w"], ((0, 1), (0, 1), (0, 0), (0, 0)))
+        w = w[jnp.asarray(ph[0].taps)][:, :, jnp.asarray(ph[1].taps)]  # [Lh, sh, Lw, sw, I, O]
+        w = w.transpose(0, 2, 4, 1, 3, 5).reshape(len(ph[0].taps), len(ph[1].taps), cin, -1)
+        # Negative pads (inputs no phase reads) crop before the conv, which pads only.
+        crop = [(max(-lo, 0), n - max(-hi, 0)) for (lo, hi), n in zip((p.pad for p in ph),
+                                                                       (h, wd), strict=True)]
+        x = x[:, crop[0][0]:crop[0][1], crop[1][0]:crop[1][1]]
+        z = lax.conv_general_dilated(x, w, window_strides=(1, 1),
+                                     padding=[(max(p.pad[0], 0), max(p.pad[1], 0)) for p in ph],
+                                     dimension_numbers=_NHWC)
+        qh, qw = ph[0].n_phase, ph[1].n_phase
+        y = z.reshape(bsz, qh, qw, s[0], s[1], -1).transpose(0, 1, 3, 2, 4, 5)
+        y = y.reshape(bsz, qh * s[0], qw * s[1], -1)[:, :out_hw[0], :out_hw[1]]
         return y + params["b"] if use_bias else y
 
     return Layer(init, apply, "convT")

@@ -103,6 +103,8 @@ CONVT_CASES = [
     (3, 4, 2, 2, (3, 3), (2, 2), "VALID"),
     (4, 4, 2, 1, (4, 4), (2, 2), 1),
     (3, 3, 1, 2, (3, 3), (2, 3), ((1, 2), (0, 2))),
+    (3, 2, 2, 2, (1, 2), (3, 4), "VALID"),  # kernel < stride: phases with no tap (bias only)
+    (3, 4, 2, 2, (5, 3), (2, 1), ((4, 3), (2, 0))),  # pads crop inputs that no phase reads
 ]
 
 
