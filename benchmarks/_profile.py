@@ -9,8 +9,10 @@ pick another algorithm, a kernel may run longer, or the device may sit idle betw
 `summary` holds per step: the summed kernel time (`kernel_ms`), the time the device was busy
 with at least one kernel (`busy_ms`, the union of the kernels' intervals, so overlapping streams
 count once), the device span of the compiled program (`module_ms`, from the profiler's
-"XLA Modules" line where there is one), the kernel launches (`kernels`), and the kernels ranked
-by time (`top`). The host-side wall time of a step minus `busy_ms` is the device's idle time.
+"XLA Modules" line where there is one), the kernel launches (`kernels`), the kernels ranked
+by time (`top`), and the same summed per XLA instruction (`top_ops`, from the "hlo_op" stat
+the GPU runtime attaches to each kernel; match it to the compiled program's HLO text). The
+host-side wall time of a step minus `busy_ms` is the device's idle time.
 
 Only device planes ("/device:...") are read, and of them the per-stream lines the profiler
 recorded from the driver ("Stream #..."); the lines it derives from those ("XLA Ops", "XLA
@@ -45,8 +47,16 @@ def busy_time(intervals: Iterable[tuple[float, float]]) -> float:
     return total
 
 
-def device_events(xspace: Any) -> dict[str, list[tuple[str, float, float]]]:
-    """{device plane name: [(kernel name, start_ns, end_ns)]} of a `ProfileData`'s kernels.
+def _hlo_op(event: Any) -> str | None:
+    for name, value in event.stats:
+        if name == "hlo_op":
+            return str(value)
+    return None
+
+
+def device_events(xspace: Any) -> dict[str, list[tuple[str, float, float, str | None]]]:
+    """{device plane name: [(kernel name, start_ns, end_ns, hlo_op or None)]} of a
+    `ProfileData`'s kernels.
 
     Per plane, the "Stream ..." lines if it has any, else every line not in DERIVED_LINES.
     """
@@ -57,8 +67,8 @@ def device_events(xspace: Any) -> dict[str, list[tuple[str, float, float]]]:
         lines = list(plane.lines)
         streams = [ln for ln in lines if ln.name.startswith("Stream")]
         use = streams or [ln for ln in lines if ln.name not in DERIVED_LINES]
-        out[plane.name] = [(ev.name, float(ev.start_ns), float(ev.start_ns + ev.duration_ns))
-                           for ln in use for ev in ln.events]
+        out[plane.name] = [(ev.name, float(ev.start_ns), float(ev.start_ns + ev.duration_ns),
+                            _hlo_op(ev)) for ln in use for ev in ln.events]
     return out
 
 
@@ -81,7 +91,8 @@ def kernel_summary(xspace: Any, steps: int, top: int = 15) -> dict[str, Any]:
 
     Returns:
       {"device", "steps", "kernels", "kernel_ms", "busy_ms", "module_ms" (None without an
-      "XLA Modules" line), "top": [{"name", "per_step", "ms", "share"}]}, all per step; with no
+      "XLA Modules" line), "top": [{"name", "per_step", "ms", "share"}], "top_ops": the same
+      per "hlo_op" as {"op", ...} (empty if no kernel names one)}, all per step; with no
       device plane {"device": None, "steps", "note"}.
     """
     if steps < 1:
@@ -92,26 +103,31 @@ def kernel_summary(xspace: Any, steps: int, top: int = 15) -> dict[str, Any]:
                 "note": "the trace has no device plane with kernels (a CPU run?)"}
     name = max(planes, key=lambda k: len(planes[k]))  # the device the steps ran on
     events = planes[name]
-    total = sum(end - start for _, start, end in events)
-    by_name: dict[str, list[float]] = {}
-    for kname, start, end in events:
-        acc = by_name.setdefault(kname, [0, 0.0])
-        acc[0] += 1
-        acc[1] += end - start
-    ranked = sorted(by_name.items(), key=lambda kv: -kv[1][1])[:top]
+    total = sum(end - start for _, start, end, _ in events)
+
+    def ranked(key: int, label: str) -> list[dict[str, Any]]:
+        acc: dict[str, list[float]] = {}
+        for ev in events:
+            if ev[key] is not None:
+                a = acc.setdefault(ev[key], [0, 0.0])
+                a[0] += 1
+                a[1] += ev[2] - ev[1]
+        return [{label: k, "per_step": n / steps, "ms": t / steps / 1e6,
+                 "share": t / total if total else float("nan")}
+                for k, (n, t) in sorted(acc.items(), key=lambda kv: -kv[1][1])[:top]]
+
     modules = module_times(xspace, name)
     return {"device": name, "steps": steps, "kernels": len(events) / steps,
             "kernel_ms": total / steps / 1e6,
-            "busy_ms": busy_time((s, e) for _, s, e in events) / steps / 1e6,
+            "busy_ms": busy_time((s, e) for _, s, e, _ in events) / steps / 1e6,
             "module_ms": sum(modules) / steps / 1e6 if modules else None,
-            "top": [{"name": k, "per_step": n / steps, "ms": t / steps / 1e6,
-                     "share": t / total if total else float("nan")}
-                    for k, (n, t) in ranked]}
+            "top": ranked(0, "name"), "top_ops": ranked(3, "op")}
 
 
 def profile_steps(run: Callable[[], Any], trace_dir: str | Path, steps: int = 20,
-                  top: int = 15) -> dict[str, Any]:
-    """Traces `steps` calls of `run` (each must block) and summarises their kernels.
+                  top: int = 15, steps_per_call: int = 1) -> dict[str, Any]:
+    """Traces `steps` calls of `run` (each must block) and summarises their kernels per step,
+    where one call runs `steps_per_call` steps (a fused program).
 
     The trace stays in `trace_dir` (TensorBoard's profile plugin or xprof can open it).
     """
@@ -126,6 +142,6 @@ def profile_steps(run: Callable[[], Any], trace_dir: str | Path, steps: int = 20
     files = sorted(trace_dir.rglob("*.xplane.pb"), key=lambda p: p.stat().st_mtime)
     if not files:
         raise RuntimeError(f"jax.profiler.trace wrote no *.xplane.pb under {trace_dir}")
-    summary = kernel_summary(ProfileData.from_file(str(files[-1])), steps, top)
+    summary = kernel_summary(ProfileData.from_file(str(files[-1])), steps * steps_per_call, top)
     summary["trace"] = str(files[-1])
     return summary

@@ -321,11 +321,13 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                      f"steps; traces in {args.profile})")
     result = C.report("nn: autoencoder train step", rows, args.out, notes=notes, columns=cols)
     if args.profile is not None:
-        top = [{"impl": r["impl"], "norm": r["norm"], "rank": i, "kernel": k["name"][:72],
-                "per_step": k["per_step"], "ms": k["ms"], "share": k["share"]}
-               for r in rows for i, k in enumerate(r["profile"].get("top", [])[:10])]
-        if top:
-            print("\n" + C.table(top))
+        for key, label in (("top", "kernel"), ("top_ops", "hlo_op")):
+            top = [{"impl": r["impl"], "norm": r["norm"], "rank": i,
+                    label: k["name" if key == "top" else "op"][:72],
+                    "per_step": k["per_step"], "ms": k["ms"], "share": k["share"]}
+                   for r in rows for i, k in enumerate(r["profile"].get(key, [])[:10])]
+            if top:
+                print("\n" + C.table(top))
     return result
 
 

@@ -10,11 +10,14 @@ Columns: trace_s and compile_s (lower / compile, apart), step_ms (median over ti
 step), windows_per_s (runs x batch / step time), ode_steps (the latent solver's attempted steps
 per rollout in the timed calls: it grows as the dynamics are learnt, so later training is
 slower), train_min (projected wall time of TrainConfig.steps: compile + steps x step time).
+`--profile DIR` then traces PROFILE_CALLS calls of each single-run row (`benchmarks/_profile.py`)
+and adds per train step the summed kernel time and the device's busy time, and prints the
+kernels and XLA instructions that take the most (the compiled HLO is written beside the trace).
 
     python benchmarks/bench_train.py [--size small|full] [--out FILE] [--device auto|cpu|gpu]
         [--steps-per-call N] [--repeats N] [--batch-size B] [--H H] [--hw PIXELS]
         [--sweep-runs R] [--sweep-batching loop|vmap|both] [--models residual,blackbox]
-        [--fuse auto|yes|no] [--recon-every E]
+        [--fuse auto|yes|no] [--recon-every E] [--profile DIR]
 
 small = the quick preset (CPU); full = the paper preset (one GPU).
 """
@@ -22,6 +25,7 @@ small = the quick preset (CPU); full = the paper preset (one GPU).
 from __future__ import annotations
 
 import dataclasses
+import re
 import statistics
 import sys
 import time
@@ -38,6 +42,7 @@ COLUMNS = ["model", "runs", "sweep", "batch", "K", "H", "hw", "recon_every", "st
            "train_min"]
 DEFAULTS = {"small": dict(preset="quick", steps_per_call=5, repeats=3, sweep_runs=2),
             "full": dict(preset="paper", steps_per_call=20, repeats=3, sweep_runs=0)}
+PROFILE_CALLS = 3  # traced calls per row with --profile
 
 
 def synthetic_pool(key: Any, n_traj: int, config: Any) -> Any:
@@ -86,13 +91,14 @@ def synthetic_pool(key: Any, n_traj: int, config: Any) -> Any:
 
 def measure(config: Any, kind: str, steps_per_call: int, repeats: int, runs: int = 1,
             n_traj: int = 64, fuse: bool | None = None,
-            sweep_vmap: bool = False) -> dict[str, Any]:
+            sweep_vmap: bool = False, profile: Path | None = None) -> dict[str, Any]:
     """Compile and time the train call of `config` with the model `kind`.
 
     fuse: one lax.scan of steps_per_call steps per program (default: engine.fuse_default(),
     i.e. on accelerators), else a one-step program run steps_per_call times (as the trainer).
     sweep_vmap: a sweep's runs vmapped into one program (True) or one single-run program called
     run after run (False, the trainer's default on one device).
+    profile: trace directory root (single runs only): adds "profile", "kernel_ms", "busy_ms".
     """
     import jax
     import jax.numpy as jnp
@@ -134,6 +140,23 @@ def measure(config: Any, kind: str, steps_per_call: int, repeats: int, runs: int
         times.append(time.perf_counter() - t0)
         ode.append(float(jax.numpy.mean(m["ode_steps"])))
     step_s = statistics.median(times) / steps_per_call
+    prof = {}
+    if profile is not None and runs == 1:
+        from benchmarks._profile import profile_steps
+
+        def run():
+            nonlocal state
+            state, out = compiled(state, pool, None, total)
+            C.block(out)
+
+        slug = re.sub(r"[^a-z0-9]+", "-", kind.lower())
+        summary = profile_steps(run, profile / slug, PROFILE_CALLS, steps_per_call=inner)
+        try:
+            (profile / f"{slug}.hlo.txt").write_text(compiled.as_text())
+        except Exception as e:  # noqa: BLE001 - not every backend gives HLO text
+            summary["hlo_error"] = repr(e)
+        prof = {"profile": summary, "kernel_ms": summary.get("kernel_ms"),
+                "busy_ms": summary.get("busy_ms")}
     d = cfg.data
     return {"model": kind, "runs": runs, "batch": d.batch_size, "K": d.K, "H": d.H,
             "hw": cfg.render.height, "recon_every": cfg.model.recon_every,
@@ -144,7 +167,7 @@ def measure(config: Any, kind: str, steps_per_call: int, repeats: int, runs: int
             "windows_per_s": runs * d.batch_size / step_s, "ode_steps": statistics.median(ode),
             "steps": cfg.train.steps,
             "train_min": (trace_s + compile_s + cfg.train.steps * step_s) / 60.0,
-            "peak_mem_gb": (C.peak_memory_bytes() or 0) / 2**30 or None}
+            "peak_mem_gb": (C.peak_memory_bytes() or 0) / 2**30 or None, **prof}
 
 
 def main(argv: list[str] | None = None) -> dict[str, Any]:
@@ -171,6 +194,9 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                    help="set a config field (repeatable), e.g. --set ode.method=bosh3")
     p.add_argument("--fuse", choices=("auto", "yes", "no"), default="auto",
                    help="steps of a call in one lax.scan (auto: on accelerators only)")
+    p.add_argument("--profile", type=Path, default=None, metavar="DIR",
+                   help=f"trace {PROFILE_CALLS} calls of each single-run row into DIR and add "
+                        "per-step kernel times (GPU)")
     args = p.parse_args(argv)
     import jax
 
@@ -205,7 +231,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     fuse = None if args.fuse == "auto" else args.fuse == "yes"
     rows = []
     for kind in args.models.split(","):
-        rows.append(measure(cfg, kind, spc, repeats, fuse=fuse))
+        rows.append(measure(cfg, kind, spc, repeats, fuse=fuse, profile=args.profile))
         print(C.table(rows[-1:], COLUMNS), flush=True)
     if sweep_runs > 1:
         modes = {"loop": [False], "vmap": [True], "both": [False, True]}
@@ -214,14 +240,25 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                                 sweep_vmap=sv))
             print(C.table(rows[-1:], COLUMNS), flush=True)
     shapes = "experiment gpu config" if args.experiment else f"{dflt['preset']} preset"
-    return C.report(f"train: fused train calls ({shapes} shapes)", rows,
-                    args.out, columns=COLUMNS + ["peak_mem_gb"], notes=[
+    prof_cols = ["kernel_ms", "busy_ms"] if args.profile is not None else []
+    result = C.report(f"train: fused train calls ({shapes} shapes)", rows,
+                      args.out, columns=COLUMNS + ["peak_mem_gb"] + prof_cols, notes=[
                         "synthetic pool with the preset's shapes; step_ms = median call / "
                         "steps_per_call; train_min = trace + compile + steps x step time",
                         "ode_steps grows as the latent dynamics are learnt: a trained model's "
                         "steps are slower than these (fresh-init) ones",
                         *([f"config overrides: {' '.join(args.overrides)}"]
-                          if args.overrides else [])])
+                          if args.overrides else []),
+                        *([f"kernel_ms / busy_ms: per train step, summed kernel time and time "
+                           f"the device ran a kernel ({PROFILE_CALLS} traced calls; traces in "
+                           f"{args.profile})"] if prof_cols else [])])
+    for key, label in (("top", "kernel"), ("top_ops", "hlo_op")):
+        top = [{"model": r["model"], "rank": i, label: k["name" if key == "top" else "op"][:72],
+                "per_step": k["per_step"], "ms": k["ms"], "share": k["share"]}
+               for r in rows for i, k in enumerate(r.get("profile", {}).get(key, [])[:12])]
+        if top:
+            print("\n" + C.table(top))
+    return result
 
 
 if __name__ == "__main__":
