@@ -41,6 +41,9 @@ from contactjax.train.engine import StopFlag, read_metrics
 
 MODEL_KINDS = ("residual", "blackbox")
 MAX_EVAL_BATCHES = 32
+# Windows per step of the evaluation's lax.map: each window encodes and decodes all H+1 of its
+# times, so 256 windows at the paper preset asked XLA for 74.7 GiB (twelfth session, H100).
+EVAL_WINDOWS_PER_CALL = 32
 
 
 # ---------------------------------------------------------------------------- evaluation
@@ -57,10 +60,11 @@ def horizon_sums(params: Any, spec: Any, batch: Any, stride: int) -> dict[str, j
 
     Returns:
       {"err": [H+1] sum of ||x - x̂||^2, "iou_m", "iou_e": [H+1] sums of decoded-rollout mask
-      IoU, "spread": [] sum over windows of the latents' squared spread (`latent_scale` times
-      B), "n": [] windows, "ode_failed": [] 1 if the solve failed}.
+      IoU, "lat_mean": [2d] mean and "lat_m2": [] summed squared distance from it of the
+      batch's B*(H+1) encoder latents (`combine_spread` pools batches), "n": [] windows,
+      "ode_failed": [] 1 if the solve failed}.
     """
-    from contactjax.eval.metrics import latent_rollout_error, latent_scale, mask_iou
+    from contactjax.eval.metrics import latent_rollout_error, mask_iou
     from contactjax.model import model
 
     B, n_times = batch.mask_m.shape[:2]
@@ -72,15 +76,28 @@ def horizon_sums(params: Any, spec: Any, batch: Any, stride: int) -> dict[str, j
     roll = model.rollout(params, spec, x[:, 0], batch.u, ts)
     x_hat = roll.x[:, ::stride]  # [B, H+1, 2d] at the window times, x_hat[:, 0] = x[:, 0]
     dec = model.decode(params, spec, x_hat)
+    mean = jnp.mean(x, axis=(0, 1))
     return {"err": jnp.sum(latent_rollout_error(x, x_hat), axis=0),
             "iou_m": jnp.sum(mask_iou(dec["mask_m"] > 0.0, batch.mask_m), axis=0),
             "iou_e": jnp.sum(mask_iou(dec["mask_e"] > 0.0, batch.mask_e), axis=0),
-            "spread": latent_scale(x) * B, "n": jnp.asarray(B, jnp.float32),
+            "lat_mean": mean, "lat_m2": jnp.sum(jnp.square(x - mean)),
+            "n": jnp.asarray(B, jnp.float32),
             "ode_failed": (roll.status != 0).astype(jnp.float32)}
 
 
+def combine_spread(means: np.ndarray, m2: np.ndarray, count: int) -> float:
+    """`eval.metrics.latent_scale` of the union of equal-sized groups, from each group's
+    mean `[G, D]` and summed squared distance from it `[G]` (Chan et al.'s pairwise update,
+    in float64: no cancellation of E|x|^2 - |E x|^2)."""
+    means, m2 = np.asarray(means, np.float64), np.asarray(m2, np.float64)
+    grand = means.mean(axis=0)
+    total = m2.sum() + count * np.sum(np.square(means - grand))
+    return float(total / (count * len(m2)))
+
+
 def evaluate_params(params: Any, config: Config, eval_pool: Any,
-                    max_batches: int = MAX_EVAL_BATCHES) -> dict[str, Any]:
+                    max_batches: int = MAX_EVAL_BATCHES,
+                    windows_per_call: int = EVAL_WINDOWS_PER_CALL) -> dict[str, Any]:
     """The brief evaluation of one trained model on held-out windows.
 
     Args:
@@ -89,11 +106,19 @@ def evaluate_params(params: Any, config: Config, eval_pool: Any,
       eval_pool: held-out trajectories (a Pool).
       max_batches: at most this many batches of DataConfig.batch_size windows (evenly spread
         over every valid window of the pool).
+      windows_per_call: windows evaluated at once (the largest divisor of batch_size not above
+        it); bounds the device memory, not the result.
 
     Returns:
       {"horizon_s": [H+1], "rollout_error": [H+1] (mean ||x - x̂||^2), "relative_rollout_error":
-      [H+1] (divided by the latent spread), "iou_m", "iou_e": [H+1], "n_windows", "ode_failed"}.
+      [H+1] (divided by the latent spread), "iou_m", "iou_e": [H+1], "n_windows",
+      "ode_failed_batches" (groups of windows evaluated at once whose solve failed)}.
+
+    Raises:
+      ValueError: if windows_per_call < 1.
     """
+    if windows_per_call < 1:
+        raise ValueError(f"windows_per_call must be >= 1, got {windows_per_call}")
     from contactjax.data.windows import all_windows, gather_windows
     from contactjax.model.model import ModelSpec
 
@@ -102,6 +127,9 @@ def evaluate_params(params: Any, config: Config, eval_pool: Any,
     traj, _ = all_windows(np.asarray(eval_pool.ok), int(eval_pool.mask_m.shape[1]), d)
     n_batches = max(1, min(max_batches, math.ceil(traj.size / d.batch_size)))
     tr, t0 = trainer.eval_indices(eval_pool, config, n_batches)
+    per_call = max(c for c in range(1, min(windows_per_call, d.batch_size) + 1)
+                   if d.batch_size % c == 0)
+    tr, t0 = tr.reshape(-1, per_call), t0.reshape(-1, per_call)
 
     @jax.jit
     def sums(params, pool, tr, t0):
@@ -109,11 +137,12 @@ def evaluate_params(params: Any, config: Config, eval_pool: Any,
             return horizon_sums(params, spec, gather_windows(pool, idx[0], idx[1], d), d.stride)
 
         out = jax.lax.map(one, (tr, t0))
-        return jax.tree_util.tree_map(lambda a: jnp.sum(a, axis=0), out)
+        per_call = {k: out.pop(k) for k in ("lat_mean", "lat_m2")}
+        return jax.tree_util.tree_map(lambda a: jnp.sum(a, axis=0), out), per_call
 
-    s = jax.device_get(sums(params, eval_pool, jnp.asarray(tr), jnp.asarray(t0)))
+    s, lat = jax.device_get(sums(params, eval_pool, jnp.asarray(tr), jnp.asarray(t0)))
     n = float(s["n"])
-    spread = float(s["spread"]) / n
+    spread = combine_spread(lat["lat_mean"], lat["lat_m2"], tr.shape[1] * (d.H + 1))
     err = np.asarray(s["err"]) / n
     dt_window = d.stride * float(np.asarray(eval_pool.dt))
     return {"horizon_s": (np.arange(d.H + 1) * dt_window).tolist(),
@@ -310,5 +339,5 @@ def run(config: Config, out: str | Path, *, progress: bool = True,
     return summary
 
 
-__all__ = ["MODEL_KINDS", "evaluate_params", "horizon_sums", "markdown_report", "plot_report",
-           "run"]
+__all__ = ["MODEL_KINDS", "combine_spread", "evaluate_params", "horizon_sums", "markdown_report",
+           "plot_report", "run"]

@@ -118,3 +118,18 @@ def test_a_finished_run_in_the_output_is_not_trained_again(setup, uninterrupted,
     assert summary["models"]["residual"]["segments"] == 1
     assert summary["models"]["residual"]["train_wall_s"] == pytest.approx(
         segments_seconds(ref_out / "residual"))
+
+
+def test_combine_spread_pools_groups_into_the_whole_sets_latent_scale():
+    from contactjax.eval.metrics import latent_scale
+
+    rng = np.random.default_rng(3)
+    x = (5.0 + rng.normal(size=(6, 7, 4)) * rng.uniform(0.1, 2.0, size=(6, 1, 1))).astype(
+        np.float32)  # 6 groups of 7 latents, offset far from 0 and unequal spreads
+    means = x.mean(axis=1)
+    m2 = np.square(x - means[:, None]).sum(axis=(1, 2))
+    pooled = main_job.combine_spread(means, m2, count=7)
+    whole = float(latent_scale(np.asarray(x, np.float64).reshape(-1, 4)))
+    assert pooled == pytest.approx(whole, rel=1e-5)
+    assert main_job.combine_spread(means[:1], m2[:1], 7) == pytest.approx(
+        float(latent_scale(x[0])), rel=1e-5)

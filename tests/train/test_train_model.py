@@ -95,6 +95,13 @@ def test_brief_evaluation_matches_the_public_api(trained):
     H = cfg.data.H
     assert len(ev["rollout_error"]) == len(ev["iou_e"]) == H + 1 and ev["n_windows"] == 16
     assert ev["rollout_error"][0] == 0.0  # x̂(t_0) = x(t_0)
+    # the same windows three at a time (3 does not divide the batch of 8: 2 are used)
+    small = evaluate_params(result.params[0], cfg, eval_pool, max_batches=2, windows_per_call=3)
+    assert small["n_windows"] == ev["n_windows"]
+    for k in ("rollout_error", "iou_m", "iou_e", "latent_spread"):
+        np.testing.assert_allclose(small[k], ev[k], rtol=1e-5, atol=1e-7, err_msg=k)
+    with pytest.raises(ValueError, match="windows_per_call"):
+        evaluate_params(result.params[0], cfg, eval_pool, windows_per_call=0)
     assert ev["horizon_s"][1] == pytest.approx(cfg.data.stride * 0.025)
     np.testing.assert_allclose(np.asarray(ev["relative_rollout_error"]) * ev["latent_spread"],
                                ev["rollout_error"], rtol=1e-5)
