@@ -23,9 +23,11 @@ give the host's side of a step. `--guard both` adds our optimizer without its no
 the guard's extra work explains. `--profile DIR` then traces 20 steps of each
 (`benchmarks/_profile.py`, traces kept in DIR) and adds per step the summed kernel time
 (`kernel_ms`), the time the device was busy (`busy_ms`) and the program's device span
-(`module_ms`), with each step's top kernels in a second table: whether a gap is in the kernels
-or between them (GPU only; a CPU trace has no device plane); each compiled program's HLO is
-written beside its trace.
+(`module_ms`), with each step's top kernels and top XLA instructions in two more tables:
+whether a gap is in the kernels or between them, and which instruction it is (GPU only; a CPU
+trace has no device plane); each compiled program's HLO is written beside its trace. Both
+networks compute the same function; the transposed convolutions are where the two libraries'
+programs differ (ours: sub-pixel form, `contactjax.nn.layers.ConvTranspose2D`).
 
     python benchmarks/bench_nn.py [--size small|full] [--out FILE] [--norm group|none|both]
                                   [--guard on|off|both] [--profile DIR]
