@@ -1,6 +1,7 @@
 """Layers against float64 numpy references written here, shape predictions, initializers."""
 
 import math
+import re
 
 import jax
 import jax.numpy as jnp
@@ -147,6 +148,39 @@ def test_conv_transpose_is_adjoint_of_conv(case):
         lhs = float(jnp.vdot(conv.apply({"w": w}, x), y))
         rhs = float(jnp.vdot(x, convt.apply({"w": w[::-1, ::-1].swapaxes(2, 3)}, y)))
     assert abs(lhs - rhs) <= 1e-10 * max(1.0, abs(lhs))
+
+
+@pytest.mark.parametrize("case", [CONVT_CASES[0], CONVT_CASES[3], CONVT_CASES[5]])
+def test_conv_transpose_gradients_match_the_dilated_form(case):
+    """Sub-pixel form vs the dilated form (lax.conv_general_dilated with lhs_dilation, as
+    lax.conv_transpose) in float64: values and both gradients; the sub-pixel step's program
+    dilates nothing, forward or backward."""
+    h, w, c, o, k, s, pad = case
+    layer = L.ConvTranspose2D(o, k, stride=s, padding=pad, use_bias=False)
+
+    def dilated(wt, x):
+        out_hw, pads = L._transpose_geometry((h, w), k, s, pad)
+        tpads = [(kk - 1 - lo, kk - 1 - hi + (n + lo + hi - kk) % ss)
+                 for n, kk, ss, (lo, hi) in zip(out_hw, k, s, pads, strict=True)]
+        return jax.lax.conv_general_dilated(x, wt, (1, 1), tpads, lhs_dilation=s,
+                                            dimension_numbers=("NHWC", "HWIO", "NHWC"))
+
+    with jax.enable_x64(True):
+        wt = jnp.asarray(RNG.normal(size=(*k, c, o)))
+        x = jnp.asarray(RNG.normal(size=(2, h, w, c)))
+        g = jnp.asarray(RNG.normal(size=dilated(wt, x).shape))
+        ours = jax.value_and_grad(lambda a, b: jnp.vdot(layer.apply({"w": a}, b), g), (0, 1))
+        ref = jax.value_and_grad(lambda a, b: jnp.vdot(dilated(a, b), g), (0, 1))
+        (v1, (dw1, dx1)), (v2, (dw2, dx2)) = ours(wt, x), ref(wt, x)
+        np.testing.assert_allclose(v1, v2, rtol=1e-12)
+        np.testing.assert_allclose(dw1, dw2, rtol=1e-10, atol=1e-12)
+        np.testing.assert_allclose(dx1, dx2, rtol=1e-10, atol=1e-12)
+        hlo = jax.jit(ours).lower(wt, x).as_text()
+        ref_hlo = jax.jit(ref).lower(wt, x).as_text()
+    ours_dil = re.findall(r"[lr]hs_dilate = \[([^\]]*)\]", hlo)
+    # the forward, input-gradient and kernel-gradient convolutions, none dilated
+    assert len(ours_dil) == 6 and set(ours_dil) == {"1, 1"}, ours_dil
+    assert set(re.findall(r"[lr]hs_dilate = \[([^\]]*)\]", ref_hlo)) > {"1, 1"}
 
 
 def test_norms_match_float64_reference():
