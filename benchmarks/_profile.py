@@ -22,7 +22,8 @@ says so and holds no numbers. Reads the trace with `jax.profiler.ProfileData` (n
 
 from __future__ import annotations
 
-from collections.abc import Callable, Iterable
+import re
+from collections.abc import Callable, Iterable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -145,3 +146,29 @@ def profile_steps(run: Callable[[], Any], trace_dir: str | Path, steps: int = 20
     summary = kernel_summary(ProfileData.from_file(str(files[-1])), steps * steps_per_call, top)
     summary["trace"] = str(files[-1])
     return summary
+
+
+def profile_program(run: Callable[[], Any], compiled: Any, trace_root: Path, name: str,
+                    steps: int, steps_per_call: int = 1) -> dict[str, Any]:
+    """`profile_steps` into trace_root/<slug of name>/, and the compiled program's HLO text to
+    trace_root/<slug>.hlo.txt (to match the "hlo_op" of `top_ops` to instructions)."""
+    slug = re.sub(r"[^a-z0-9]+", "-", name.lower()).strip("-")
+    summary = profile_steps(run, trace_root / slug, steps, steps_per_call=steps_per_call)
+    try:
+        (trace_root / f"{slug}.hlo.txt").write_text(compiled.as_text())
+    except Exception as e:  # noqa: BLE001 - not every backend gives HLO text
+        summary["hlo_error"] = repr(e)
+    return summary
+
+
+def top_tables(rows: list[dict[str, Any]], keys: Sequence[str], n: int = 10
+               ) -> list[list[dict[str, Any]]]:
+    """Two tables from rows holding a `profile_steps` summary under "profile": the top `n`
+    kernels and the top `n` instructions of each row, labelled by the row's `keys` columns
+    (rows without a device profile add nothing)."""
+    tables = []
+    for key, label, field in (("top", "kernel", "name"), ("top_ops", "hlo_op", "op")):
+        tables.append([{**{c: r[c] for c in keys}, "rank": i, label: k[field][:72],
+                        "per_step": k["per_step"], "ms": k["ms"], "share": k["share"]}
+                       for r in rows for i, k in enumerate(r.get("profile", {}).get(key, [])[:n])])
+    return tables

@@ -51,6 +51,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from benchmarks import _common as C
+from benchmarks._profile import profile_program, top_tables
 from contactjax.eval.stats import t_interval
 
 H = W = 64
@@ -322,28 +323,16 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                      f"device ran a kernel, the program's device span ({PROFILE_STEPS} traced "
                      f"steps; traces in {args.profile})")
     result = C.report("nn: autoencoder train step", rows, args.out, notes=notes, columns=cols)
-    if args.profile is not None:
-        for key, label in (("top", "kernel"), ("top_ops", "hlo_op")):
-            top = [{"impl": r["impl"], "norm": r["norm"], "rank": i,
-                    label: k["name" if key == "top" else "op"][:72],
-                    "per_step": k["per_step"], "ms": k["ms"], "share": k["share"]}
-                   for r in rows for i, k in enumerate(r["profile"].get(key, [])[:10])]
-            if top:
-                print("\n" + C.table(top))
+    for table in top_tables(rows, ("impl", "norm")) if args.profile is not None else []:
+        if table:
+            print("\n" + C.table(table))
     return result
 
 
 def add_profile(row: dict[str, Any], item: dict[str, Any], trace_root: Path) -> None:
-    """Traces PROFILE_STEPS steps of a prepared step, adds their kernel summary to `row` and
-    writes the compiled program's HLO beside the trace (to match kernels to instructions)."""
-    from benchmarks._profile import profile_steps
-
-    slug = re.sub(r"[^a-z0-9]+", "-", f"{row['impl']}-{row['norm']}".lower()).strip("-")
-    summary = profile_steps(item["run"], trace_root / slug, PROFILE_STEPS)
-    try:
-        (trace_root / f"{slug}.hlo.txt").write_text(item["compiled"].as_text())
-    except Exception as e:  # noqa: BLE001 - not every backend gives HLO text
-        summary["hlo_error"] = repr(e)
+    """Traces PROFILE_STEPS steps of a prepared step and adds their kernel summary to `row`."""
+    summary = profile_program(item["run"], item["compiled"], trace_root,
+                              f"{row['impl']}-{row['norm']}", PROFILE_STEPS)
     row["profile"] = summary
     for key in ("kernel_ms", "busy_ms", "module_ms"):
         row[key] = summary.get(key)

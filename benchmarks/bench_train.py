@@ -25,7 +25,6 @@ small = the quick preset (CPU); full = the paper preset (one GPU).
 from __future__ import annotations
 
 import dataclasses
-import re
 import statistics
 import sys
 import time
@@ -36,6 +35,7 @@ if __package__ in (None, ""):  # run as a script: make the repository root impor
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from benchmarks import _common as C
+from benchmarks._profile import profile_program, top_tables
 
 COLUMNS = ["model", "runs", "sweep", "batch", "K", "H", "hw", "recon_every", "steps_per_call",
            "fused", "trace_s", "compile_s", "step_ms", "windows_per_s", "ode_steps", "steps",
@@ -142,19 +142,13 @@ def measure(config: Any, kind: str, steps_per_call: int, repeats: int, runs: int
     step_s = statistics.median(times) / steps_per_call
     prof = {}
     if profile is not None and runs == 1:
-        from benchmarks._profile import profile_steps
-
         def run():
             nonlocal state
             state, out = compiled(state, pool, None, total)
             C.block(out)
 
-        slug = re.sub(r"[^a-z0-9]+", "-", kind.lower())
-        summary = profile_steps(run, profile / slug, PROFILE_CALLS, steps_per_call=inner)
-        try:
-            (profile / f"{slug}.hlo.txt").write_text(compiled.as_text())
-        except Exception as e:  # noqa: BLE001 - not every backend gives HLO text
-            summary["hlo_error"] = repr(e)
+        summary = profile_program(run, compiled, profile, kind, PROFILE_CALLS,
+                                  steps_per_call=inner)
         prof = {"profile": summary, "kernel_ms": summary.get("kernel_ms"),
                 "busy_ms": summary.get("busy_ms")}
     d = cfg.data
@@ -252,12 +246,9 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                         *([f"kernel_ms / busy_ms: per train step, summed kernel time and time "
                            f"the device ran a kernel ({PROFILE_CALLS} traced calls; traces in "
                            f"{args.profile})"] if prof_cols else [])])
-    for key, label in (("top", "kernel"), ("top_ops", "hlo_op")):
-        top = [{"model": r["model"], "rank": i, label: k["name" if key == "top" else "op"][:72],
-                "per_step": k["per_step"], "ms": k["ms"], "share": k["share"]}
-               for r in rows for i, k in enumerate(r.get("profile", {}).get(key, [])[:12])]
-        if top:
-            print("\n" + C.table(top))
+    for table in top_tables(rows, ("model",), n=12):
+        if table:
+            print("\n" + C.table(table))
     return result
 
 

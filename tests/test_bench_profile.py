@@ -83,3 +83,16 @@ def test_kernel_summary_of_a_trace_without_a_device_plane():
     assert s["device"] is None and "no device plane" in s["note"]
     with pytest.raises(ValueError, match="steps=0"):
         P.kernel_summary(xspace([("/host:CPU", {})]), steps=0)
+
+
+def test_top_tables_label_each_rows_kernels_and_instructions():
+    prof = {"top": [{"name": "k" * 80, "per_step": 1.0, "ms": 2.0, "share": 0.5}],
+            "top_ops": [{"op": "conv.1", "per_step": 2.0, "ms": 3.0, "share": 0.75},
+                        {"op": "fusion.2", "per_step": 1.0, "ms": 1.0, "share": 0.25}]}
+    rows = [{"impl": "ours", "norm": "none", "profile": prof},
+            {"impl": "cpu row", "norm": "none", "profile": {"device": None}}]
+    kernels, ops = P.top_tables(rows, ("impl", "norm"), n=1)
+    assert kernels == [{"impl": "ours", "norm": "none", "rank": 0, "kernel": "k" * 72,
+                        "per_step": 1.0, "ms": 2.0, "share": 0.5}]
+    assert ops == [{"impl": "ours", "norm": "none", "rank": 0, "hlo_op": "conv.1",
+                    "per_step": 2.0, "ms": 3.0, "share": 0.75}]

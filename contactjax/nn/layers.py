@@ -404,9 +404,8 @@ def ConvTranspose2D(out_channels: int, kernel_size: int | Sequence[int] = 4, *,
         w = w[jnp.asarray(ph[0].taps)][:, :, jnp.asarray(ph[1].taps)]  # [Lh, sh, Lw, sw, I, O]
         w = w.transpose(0, 2, 4, 1, 3, 5).reshape(len(ph[0].taps), len(ph[1].taps), cin, -1)
         # Negative pads (inputs no phase reads) crop before the conv, which pads only.
-        crop = [(max(-lo, 0), n - max(-hi, 0)) for (lo, hi), n in zip((p.pad for p in ph),
-                                                                       (h, wd), strict=True)]
-        x = x[:, crop[0][0]:crop[0][1], crop[1][0]:crop[1][1]]
+        (th, bh), (lw, rw) = ph[0].pad, ph[1].pad
+        x = x[:, max(-th, 0):h - max(-bh, 0), max(-lw, 0):wd - max(-rw, 0)]
         z = lax.conv_general_dilated(x, w, window_strides=(1, 1),
                                      padding=[(max(p.pad[0], 0), max(p.pad[1], 0)) for p in ph],
                                      dimension_numbers=_NHWC)

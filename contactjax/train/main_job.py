@@ -137,8 +137,8 @@ def evaluate_params(params: Any, config: Config, eval_pool: Any,
             return horizon_sums(params, spec, gather_windows(pool, idx[0], idx[1], d), d.stride)
 
         out = jax.lax.map(one, (tr, t0))
-        per_call = {k: out.pop(k) for k in ("lat_mean", "lat_m2")}
-        return jax.tree_util.tree_map(lambda a: jnp.sum(a, axis=0), out), per_call
+        lat = {k: out.pop(k) for k in ("lat_mean", "lat_m2")}  # per call: pooled on the host
+        return jax.tree_util.tree_map(lambda a: jnp.sum(a, axis=0), out), lat
 
     s, lat = jax.device_get(sums(params, eval_pool, jnp.asarray(tr), jnp.asarray(t0)))
     n = float(s["n"])
