@@ -561,6 +561,131 @@ def with_overrides(cfg: Config, assignments: Sequence[str]) -> Config:
     return from_dict(Config, data)
 
 
+# ---------------------------------------------------------------------------- control
+
+TASKS = ("reach", "push", "push_pose")
+PLANNERS = ("cem", "mppi", "grad", "cem_grad")
+
+
+@dataclass(frozen=True)
+class TaskConfig:
+    """A closed-loop control task (contactjax.control) and its seeded evaluation set.
+
+    Goals are made reachable by construction: from each start, `goal_frames` frames of the
+    dataset's scripted approach-and-push of object 0 (push, push_pose) or of its smooth random
+    controls (reach) are simulated, and the final state is the goal. A start whose goal moved
+    the object (push tasks) or the pusher (reach) less than `min_goal_dist_m` is replaced by the
+    next of `candidates` draws, so goals are not trivially met at the start.
+
+    Success (checked after every frame; the episode ends there or at `time_limit_frames`):
+      push: object 0's centre within pos_tol_m of the goal (in the table plane);
+      push_pose: that, and its yaw within yaw_tol_deg modulo its symmetry (box: 90 deg when
+        square in xy, else 180; capsule: 180; sphere: any yaw; mesh: 360);
+      reach: the pusher within pos_tol_m, its yaw within yaw_tol_deg and the finger angle
+        within finger_tol_deg of the goal.
+    """
+
+    name: str = "push"
+    episodes: int = 100
+    seed: int = 0
+    goal_frames: int = 40
+    time_limit_frames: int = 120
+    pos_tol_m: float = 0.02
+    yaw_tol_deg: float = 15.0
+    finger_tol_deg: float = 15.0
+    min_goal_dist_m: float = 0.04
+    candidates: int = 4
+
+    def __post_init__(self):
+        o = "TaskConfig"
+        _check_choice(o, "name", self.name, set(TASKS))
+        _check_int(o, "episodes", self.episodes, 1, 1 << 20)
+        _check_int(o, "seed", self.seed, 0, 2**31 - 1)
+        _check_int(o, "goal_frames", self.goal_frames, 1, 1 << 16)
+        _check_int(o, "time_limit_frames", self.time_limit_frames, 1, 1 << 20)
+        _check_range(o, "pos_tol_m", self.pos_tol_m, 0.0, 1.0, lo_open=True)
+        _check_range(o, "yaw_tol_deg", self.yaw_tol_deg, 0.0, 180.0, lo_open=True)
+        _check_range(o, "finger_tol_deg", self.finger_tol_deg, 0.0, 180.0, lo_open=True)
+        _check_range(o, "min_goal_dist_m", self.min_goal_dist_m, 0.0, 1.0)
+        _check_int(o, "candidates", self.candidates, 1, 64)
+
+
+@dataclass(frozen=True)
+class CostConfig:
+    """Weights of a planner's cost (contactjax.control).
+
+    Latent cost (a learned model): sum over the planned times of
+    (w_m |x_m - g_m|^2 + w_e |x_e - g_e|^2) / latent_dim toward the goal latent g, the last
+    time weighted by terminal_weight; plus mask_weight times the mean squared difference of the
+    decoded masks at the last time (w_m, w_e weighting the manipulator and object masks).
+    Oracle cost (the true state): the same sum with the pusher's and the object's pose errors,
+    scaled by the task's tolerances, in place of the latent distances.
+    Both add action_weight * mean(u^2).
+    """
+
+    w_m: float = 0.2
+    w_e: float = 1.0
+    terminal_weight: float = 4.0
+    action_weight: float = 1e-3
+    mask_weight: float = 0.0
+
+    def __post_init__(self):
+        for f in dataclasses.fields(self):
+            _check_range("CostConfig", f.name, getattr(self, f.name), 0.0, 1e6)
+        if self.w_m == 0 and self.w_e == 0:
+            _fail("CostConfig", "w_e", self.w_e, "w_m > 0 or w_e > 0")
+
+
+@dataclass(frozen=True)
+class PlannerConfig:
+    """A receding-horizon planner (contactjax.control.planners).
+
+    horizon planned actions, each held action_repeat frames (SimConfig.frame_dt each); after
+    planning, the first `execute` actions run and the plan, shifted, warm-starts the next one.
+    cem / mppi: `iterations` rounds of `samples` sequences from N(mean, std^2) clipped to
+    [-1, 1] (the warm start is one of them), refit to the `elites` lowest costs; mppi weights
+    the elites by exp(-(cost - min) / (temperature * gap)), gap = their mean cost - min.
+    grad: `grad_iterations` Adam steps (lr grad_lr, cosine-decayed) on z with u = tanh(z),
+    through the model's rollout gradient.
+    cem_grad: cem, then grad from its plan.
+    """
+
+    kind: str = "cem"
+    horizon: int = 8
+    action_repeat: int = 3
+    execute: int = 1
+    samples: int = 256
+    elites: int = 32
+    iterations: int = 6
+    init_std: float = 0.5
+    min_std: float = 0.05
+    momentum: float = 0.1
+    temperature: float = 0.5
+    grad_iterations: int = 20
+    grad_lr: float = 0.1
+
+    def __post_init__(self):
+        o = "PlannerConfig"
+        _check_choice(o, "kind", self.kind, set(PLANNERS))
+        _check_int(o, "horizon", self.horizon, 1, 4096)
+        _check_int(o, "action_repeat", self.action_repeat, 1, 1000)
+        _check_int(o, "execute", self.execute, 1, self.horizon)
+        _check_int(o, "samples", self.samples, 2, 1 << 20)
+        _check_int(o, "elites", self.elites, 1, self.samples)
+        _check_int(o, "iterations", self.iterations, 1, 1 << 12)
+        _check_range(o, "init_std", self.init_std, 0.0, 10.0, lo_open=True)
+        _check_range(o, "min_std", self.min_std, 0.0, self.init_std)
+        _check_range(o, "momentum", self.momentum, 0.0, 1.0, hi_open=True)
+        _check_range(o, "temperature", self.temperature, 0.0, 1e6, lo_open=True)
+        _check_int(o, "grad_iterations", self.grad_iterations, 1, 1 << 16)
+        _check_range(o, "grad_lr", self.grad_lr, 0.0, 10.0, lo_open=True)
+
+    @property
+    def frames_per_replan(self) -> int:
+        """Frames simulated between two replanning steps."""
+        return self.execute * self.action_repeat
+
+
 # ---------------------------------------------------------------------------- presets
 
 
@@ -613,7 +738,8 @@ def preset(name: str) -> Config:
 
 
 __all__ = [
-    "CameraConfig", "Config", "ControlConfig", "DataConfig", "LossWeights", "ModelConfig",
-    "ODEConfig", "ObjectConfig", "PRESETS", "RenderConfig", "SimConfig", "TrainConfig",
+    "CameraConfig", "Config", "ControlConfig", "CostConfig", "DataConfig", "LossWeights",
+    "ModelConfig", "ODEConfig", "ObjectConfig", "PLANNERS", "PRESETS", "PlannerConfig",
+    "RenderConfig", "SimConfig", "TASKS", "TaskConfig", "TrainConfig",
     "from_dict", "preset", "to_dict", "with_overrides",
 ]

@@ -457,11 +457,31 @@ def contact_label(force_residual: Array, touch: Array, rule: str, contact_thresh
     raise ValueError(f"rule={rule!r} is invalid; expected 'force' or 'touch'")
 
 
+def body_velocities(d, root_ids: np.ndarray) -> tuple[Array, Array]:
+    """(lin_vel, ang_vel): [nbody, 3] world velocity of each body frame's origin and world
+    angular velocity, from MJX's com-based cvel (needs d.cvel and d.subtree_com)."""
+    c0 = d.subtree_com[root_ids]  # [nbody, 3] reference point of cvel
+    w = d.cvel[:, :3]
+    return d.cvel[:, 3:] + jnp.cross(w, d.xpos - c0), w
+
+
+def frame_kinematics(m_i: mjx.Model, d: mjx.Data, root_ids: np.ndarray) -> dict:
+    """Poses and velocities of state d (what a frame's record holds, without sensors): xpos,
+    xquat, lin_vel, ang_vel [nbody, 3|4], geom_xpos [ngeom, 3], geom_xmat [ngeom, 3, 3].
+
+    Position and velocity stages only (no constraint solve), for rendering a state that no
+    step has passed through yet (the last state of an env step).
+    """
+    d = mjx.com_vel(m_i, mjx.com_pos(m_i, mjx.kinematics(m_i, d)))
+    lin_vel, ang_vel = body_velocities(d, root_ids)
+    return dict(xpos=d.xpos, xquat=d.xquat, lin_vel=lin_vel, ang_vel=ang_vel,
+                geom_xpos=d.geom_xpos, geom_xmat=d.geom_xmat)
+
+
 def _record(st: _Static, root_ids: np.ndarray, d_pre, d_fwd, u) -> dict:
     """Frame fields from the pre-step state `d_pre` and the forward pass `d_fwd` at that state."""
     c0 = d_fwd.subtree_com[root_ids]  # [nbody, 3] reference point of cvel / cacc
-    w = d_fwd.cvel[:, :3]
-    lin_vel = d_fwd.cvel[:, 3:] + jnp.cross(w, d_fwd.xpos - c0)
+    lin_vel, w = body_velocities(d_fwd, root_ids)
     # finger: acceleration of its centre of mass (gravity included, as MuJoCo's cacc starts from
     # -g at the world), a_c = a_ref + alpha x (p - c0) + w x v_p (mj_objectAcceleration)
     f = st.finger_body
@@ -493,46 +513,74 @@ def _record(st: _Static, root_ids: np.ndarray, d_pre, d_fwd, u) -> dict:
     )
 
 
+def init_data(mx: mjx.Model, st: _Static, p: TrajParams) -> tuple[mjx.Model, mjx.Data]:
+    """(m_i, d): one trajectory's MJX model and its data at p.qpos0, p.qvel0 (nothing computed)."""
+    m_i = model_for(mx, st, p)
+    return m_i, mjx.make_data(m_i).replace(qpos=p.qpos0, qvel=p.qvel0)
+
+
+def step_frame(m_i: mjx.Model, st: _Static, root_ids: np.ndarray, d: mjx.Data, u: Array, *,
+               record: bool = True) -> tuple[mjx.Data, dict | None]:
+    """One frame interval: `frame_skip` MJX steps with the control u held (the only place
+    where the simulator advances a frame; `rollout`, the control env and its oracle use it).
+
+    Args:
+      m_i: one trajectory's model (`init_data`); st: the scene's static facts.
+      root_ids: [nbody] body_rootid of the scene's MjModel.
+      d: the state at frame t; u: [5] control in [-1, 1] applied from frame t to t + 1.
+      record: also return frame t's record (the fields of `Trajectories` at t, without
+        time/geom_size/status: poses, velocities, sensors, the contact label) from the first
+        step's forward pass; False skips it (a planner's model needs only the next state).
+
+    Returns:
+      (the state at frame t + 1, the record of frame t or None).
+    """
+    d = d.replace(ctrl=u)
+    if not record:
+        return jax.lax.fori_loop(0, st.frame_skip, lambda k, d: mjx.step(m_i, d), d), None
+    rec0 = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype),
+                        jax.eval_shape(lambda d: _record(st, root_ids, d, d, d.ctrl), d))
+
+    # one mjx.step in the program (compile time): the first step's forward pass is the
+    # record of this frame, kept with a select
+    def substep(k, carry):
+        d, rec = carry
+        d1 = mjx.step(m_i, d)
+        new = _record(st, root_ids, d, d1, u)
+        rec = jax.tree.map(lambda a, b: jnp.where(k == 0, a, b), new, rec)
+        return d1, rec
+
+    return jax.lax.fori_loop(0, st.frame_skip, substep, (d, rec0))
+
+
+def status_flags(st: _Static, qpos: Array, qvel: Array) -> Array:
+    """[] int32 STATUS_* bits of states qpos [..., nq], qvel [..., nv] (reduced over all axes)."""
+    finite = jnp.all(jnp.isfinite(qpos)) & jnp.all(jnp.isfinite(qvel))
+    blowup = jnp.any(jnp.abs(qvel) > BLOWUP_QVEL)
+    obj_pos = jnp.stack([qpos[..., a:a + 3] for a in st.object_qpos_adr], axis=-2)  # [.., n, 3]
+    off = jnp.any(jnp.linalg.norm(obj_pos[..., :2], axis=-1) > st.workspace_radius) | jnp.any(
+        obj_pos[..., 2] < FALL_Z)
+    return (jnp.where(finite, 0, STATUS_NAN) | jnp.where(blowup, STATUS_BLOWUP, 0)
+            | jnp.where(off, STATUS_OFF_TABLE, 0)).astype(jnp.int32)
+
+
 def _rollout_one(mx: mjx.Model, p: TrajParams, st: _Static, root_ids: np.ndarray,
                  n_frames: int) -> dict:
     """One trajectory: scan over frames, frame_skip physics steps per frame."""
-    m_i = model_for(mx, st, p)
-    d = mjx.make_data(m_i).replace(qpos=p.qpos0, qvel=p.qvel0)
+    m_i, d = init_data(mx, st, p)
     px, py = st.pusher_qpos_adr[:2]
     vx, vy = st.pusher_dof_adr[:2]
     obj_xy_idx = np.array([[a, a + 1] for a in st.object_qpos_adr])
-
     fq, fv = st.finger_qpos_adr, st.finger_dof_adr
-    rec0 = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype),
-                        jax.eval_shape(lambda d: _record(st, root_ids, d, d, d.ctrl), d))
 
     def frame(d, t):
         u = controls.control_at(p.plan, t, d.qpos[jnp.array([px, py])],
                                 d.qvel[jnp.array([vx, vy])], d.qpos[fq], d.qvel[fv],
                                 d.qpos[obj_xy_idx], st.push_gain, XY_REACH)
-        d = d.replace(ctrl=u)
-
-        # one mjx.step in the program (compile time): the first step's forward pass is the
-        # record of this frame, kept with a select
-        def substep(k, carry):
-            d, rec = carry
-            d1 = mjx.step(m_i, d)
-            new = _record(st, root_ids, d, d1, u)
-            rec = jax.tree.map(lambda a, b: jnp.where(k == 0, a, b), new, rec)
-            return d1, rec
-
-        return jax.lax.fori_loop(0, st.frame_skip, substep, (d, rec0))
+        return step_frame(m_i, st, root_ids, d, u)
 
     _, rec = jax.lax.scan(frame, d, jnp.arange(n_frames))
-    qpos, qvel = rec["qpos"], rec["qvel"]
-    finite = jnp.all(jnp.isfinite(qpos)) & jnp.all(jnp.isfinite(qvel))
-    blowup = jnp.any(jnp.abs(qvel) > BLOWUP_QVEL)
-    obj_pos = jnp.stack([qpos[:, a:a + 3] for a in st.object_qpos_adr], axis=1)  # [T, n_obj, 3]
-    off = jnp.any(jnp.linalg.norm(obj_pos[..., :2], axis=-1) > st.workspace_radius) | jnp.any(
-        obj_pos[..., 2] < FALL_Z)
-    status = (jnp.where(finite, 0, STATUS_NAN) | jnp.where(blowup, STATUS_BLOWUP, 0)
-              | jnp.where(off, STATUS_OFF_TABLE, 0)).astype(jnp.int32)
-    rec["status"] = status
+    rec["status"] = status_flags(st, rec["qpos"], rec["qvel"])
     rec["geom_size"] = m_i.geom_size
     return rec
 
