@@ -5,6 +5,7 @@
     contactjax train --preset quick|paper [--model residual|blackbox] [--sweep seeds=5 lr=...]
     contactjax evaluate RUN_DIR [RUN_DIR ...] [--out DIR]
     contactjax run --preset quick|paper [--out DIR]     (the main job)
+    contactjax control --run RUN_DIR | --model oracle [--task push] [--planner cem] [--out DIR]
     contactjax bench [--only sim,render,...] [--out FILE] [--size small|full]
 
 Bad arguments print one line `contactjax: error: ...` and exit with status 2; no traceback.
@@ -77,6 +78,10 @@ def build_parser() -> argparse.ArgumentParser:
         "run", help="the main job: generate, train both models, evaluate, report"))
     for q in (t, r):
         _add_distributed_arguments(q)
+    from contactjax.control.commands import add_control_arguments
+
+    add_control_arguments(sub.add_parser(
+        "control", help="closed-loop control episodes: planners on learned models, the oracle"))
 
     b = sub.add_parser("bench", help="run the benchmarks (benchmarks/bench_*.py)")
     b.add_argument("--only", default=None,
@@ -192,6 +197,10 @@ def main(argv: Sequence[str] | None = None) -> int:
             from contactjax.eval.commands import evaluate_command
 
             return evaluate_command(args)
+        if args.command == "control":
+            from contactjax.control.commands import control_command
+
+            return control_command(args)
     except _UsageError as e:
         print(f"contactjax: error: {e}", file=sys.stderr)
         return EXIT_USAGE

@@ -247,6 +247,11 @@ def step(env: Env, state: EnvState, action: Array) -> tuple[EnvState, Obs]:
     return state, _obs(env, state.history, state.contact)
 
 
+def observe(env: Env, state: EnvState) -> Obs:
+    """The Obs of a state (what `reset_to` and `step` return with it)."""
+    return _obs(env, state.history, state.contact)
+
+
 def step_many(env: Env, state: EnvState, actions: Array) -> tuple[EnvState, View, Array]:
     """`step` over F frames (lax.scan): actions [B, F, 5]; returns (the final state, the
     View of each new frame with leading [F, B], the qpos [F, B, nq] of each new frame)."""
@@ -258,5 +263,5 @@ def step_many(env: Env, state: EnvState, actions: Array) -> tuple[EnvState, View
     return state, views, qpos
 
 
-__all__ = ["Env", "EnvState", "Obs", "View", "make_env", "reset", "reset_to", "step",
+__all__ = ["Env", "EnvState", "Obs", "View", "make_env", "observe", "reset", "reset_to", "step",
            "step_many"]

@@ -63,6 +63,8 @@ class Episode(NamedTuple):
       yaw_period: [n] float32 radians after which object 0 looks the same (0: any yaw).
       goal_dist: [n] float32 metres the goal rollout moved the object (push tasks) or the
         pusher (reach).
+      goal_actions: [n, goal_frames, 5] the controls of the goal rollout: replayed open loop
+        from the start they reach the goal (how the goal was made; never shown to a planner).
     """
 
     index: Array
@@ -74,6 +76,7 @@ class Episode(NamedTuple):
     goal_mask_e: Array
     yaw_period: Array
     goal_dist: Array
+    goal_actions: Array
 
 
 def quat_yaw(q: Array) -> Array:
@@ -210,7 +213,8 @@ def sample_episodes(env: Env, task: TaskConfig, key: PRNGKey, n: int) -> Episode
         goal=pose_of(st, traj.qpos[:, -1]), goal_frames=goal_frames, goal_mask_m=fr.mask_m,
         goal_mask_e=fr.mask_e,
         yaw_period=yaw_period(st.kinds[0], start.obj_size[:, 0]),
-        goal_dist=jnp.asarray(moved.reshape(-1)[pick], jnp.float32))
+        goal_dist=jnp.asarray(moved.reshape(-1)[pick], jnp.float32),
+        goal_actions=traj.ctrl[:, :-1])
 
 
 def evaluation_set(env: Env, task: TaskConfig) -> Episode:

@@ -1,0 +1,378 @@
+"""Closed-loop episodes: a controller replans, the environment executes, the task is scored.
+
+    ctrl = Controller(kind="latent", task=TaskConfig(name="push"), planner=PlannerConfig())
+    out = run_episodes(env, ctrl, episodes, key, model=model)    # episodes: tasks.Episode [B]
+    out.records                                                  # one dict per episode
+
+Controllers (`Controller.kind`):
+  latent  a learned model (`cj.Model`): the last K frames are encoded, the planner minimises
+          the latent cost toward the encoded goal frames (control/latent.py);
+  oracle  the same planner with MJX as the model and the cost on the true pose (oracle.py);
+  hold    the do-nothing baseline: the pusher holds its start position (the centring springs'
+          rest control, x / XY_REACH and y / XY_REACH; z, yaw and finger 0);
+  random  the random baseline: the dataset's smooth random (OU) controls, open loop.
+
+One replanning step: `plan_step` (jitted, timed on the host) chooses the next
+PlannerConfig.frames_per_replan frames of actions for all B episodes; `execute` (jitted) runs
+them through `env.step` and scores every new frame. An episode is done at its first successful
+frame or at the time limit (TaskConfig.time_limit_frames); its final errors are those of that
+frame. Episodes the simulator flags (NaN, blow-up, object off the table) count as failures and
+carry their status. The batch stops early when every episode is done.
+
+For a latent controller each step also records the model's one-step prediction: the latent it
+predicted for the state after the executed actions, compared with the encoding of the frames
+actually observed there (`pred_err`, mean squared latent error), and its decoded masks (videos).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+import time
+from collections.abc import Callable
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import contactjax as cj
+from contactjax._types import Array, PRNGKey
+from contactjax.config import CostConfig, PlannerConfig, TaskConfig
+from contactjax.control import latent, oracle, planners, tasks
+from contactjax.control import env as envlib
+from contactjax.control.env import Env, EnvState
+from contactjax.sim import controls
+from contactjax.sim import rollout as ro
+from contactjax.sim.scene import N_CTRL, XY_REACH
+
+KINDS = ("latent", "oracle", "hold", "random")
+
+
+def default_cost(task: str) -> CostConfig:
+    """The cost weights for a task: reach ignores the object (w_e = 0), the push tasks weigh
+    the pusher (whose goal is behind the pushed object) at 0.2 of the object."""
+    return CostConfig(w_m=1.0, w_e=0.0) if task == "reach" else CostConfig()
+
+
+@dataclasses.dataclass(frozen=True)
+class Controller:
+    """How actions are chosen (static, hashable).
+
+    Fields:
+      kind: "latent", "oracle", "hold" or "random" (module docstring).
+      task: the TaskConfig (the time limit; the oracle's cost).
+      planner: the PlannerConfig (baselines use only its frames_per_replan).
+      cost: the CostConfig; None: `default_cost(task.name)`.
+    """
+
+    kind: str
+    task: TaskConfig
+    planner: PlannerConfig = PlannerConfig()
+    cost: CostConfig | None = None
+
+    def __post_init__(self):
+        if self.kind not in KINDS:
+            raise ValueError(f"Controller.kind={self.kind!r} is invalid; expected one of {KINDS}")
+        if not isinstance(self.task, TaskConfig):
+            raise TypeError(f"Controller.task: expected a TaskConfig, got "
+                            f"{type(self.task).__name__}")
+        if not isinstance(self.planner, PlannerConfig):
+            raise TypeError(f"Controller.planner: expected a PlannerConfig, got "
+                            f"{type(self.planner).__name__}")
+        if self.cost is None:
+            object.__setattr__(self, "cost", default_cost(self.task.name))
+
+    @property
+    def plans(self) -> bool:
+        """Whether a planner runs (latent, oracle)."""
+        return self.kind in ("latent", "oracle")
+
+    @property
+    def n_replans(self) -> int:
+        """Replanning steps that cover the time limit."""
+        return math.ceil(self.task.time_limit_frames / self.planner.frames_per_replan)
+
+
+class CtrlState(NamedTuple):
+    """A controller's state, [B] episodes (fields a kind does not use are small zeros).
+
+    Fields:
+      mean: [B, T, 5] warm start (the shifted previous plan).
+      key: [B] PRNG keys.
+      goal: latent.LatentGoal [B] (latent) or oracle.PoseGoal [B] (oracle).
+      pred_x: [B, 2d] latent the model predicted for the current state (latent).
+      pred_err: [B] sum of squared one-step latent prediction errors; pred_n: [B] their count.
+      fixed: [B, L, 5] the baselines' open-loop actions (hold: repeated; random: OU).
+      step: [] int32 replanning steps taken.
+    """
+
+    mean: Array
+    key: Array
+    goal: Any
+    pred_x: Array
+    pred_err: Array
+    pred_n: Array
+    fixed: Array
+    step: Array
+
+
+class Tracker(NamedTuple):
+    """Scoring of [B] episodes: done, t_success (frame of the first success, -1 if none),
+    final (tasks.errors dict at the final frame), frames (frames until done)."""
+
+    done: Array
+    t_success: Array
+    final: dict
+    frames: Array
+
+
+# ---------------------------------------------------------------------------- init
+
+
+def _baseline_actions(ctrl: Controller, env: Env, episodes: tasks.Episode,
+                      keys: Array) -> Array:
+    """[B, L, 5] open-loop actions of a baseline, L = n_replans * frames_per_replan."""
+    b = episodes.index.shape[0]
+    length = ctrl.n_replans * ctrl.planner.frames_per_replan
+    if ctrl.kind == "hold":
+        px, py = env.st.pusher_qpos_adr[:2]
+        q = episodes.start.qpos0
+        u = jnp.zeros((b, N_CTRL)).at[:, 0].set(q[:, px] / XY_REACH).at[:, 1].set(
+            q[:, py] / XY_REACH)
+        return jnp.broadcast_to(jnp.clip(u, -1, 1)[:, None], (b, length, N_CTRL))
+    if ctrl.kind == "random":
+        c = env.config.sim.control
+        ou = jax.vmap(lambda k: controls.ou_sequence(k, length, env.frame_dt, c.ou_theta,
+                                                     c.ou_sigma))(keys)
+        return jnp.clip(ou, -1.0, 1.0)
+    return jnp.zeros((b, 1, N_CTRL))
+
+
+def _goal(ctrl: Controller, model: cj.Model | None, episodes: tasks.Episode) -> Any:
+    if ctrl.kind == "latent":
+        return latent.goal_of(model, episodes.goal_frames)
+    if ctrl.kind == "oracle":
+        return oracle.PoseGoal(pose=episodes.goal, yaw_period=episodes.yaw_period)
+    return jnp.zeros(episodes.index.shape)
+
+
+@functools.partial(jax.jit, static_argnums=0)
+def init_controller(ctrl: Controller, env: Env, model: cj.Model | None,
+                    episodes: tasks.Episode, key: PRNGKey) -> CtrlState:
+    """The controller's state for B episodes (the goal encoded once, zero warm starts); each
+    episode's noise comes from fold_in(key, its index)."""
+    b = episodes.index.shape[0]
+    # one key per episode from its index: an episode's noise does not depend on its batch
+    keys = jax.vmap(lambda i: jax.random.split(jax.random.fold_in(key, i)))(episodes.index)
+    d = model.state_dim if ctrl.kind == "latent" else 1
+    return CtrlState(mean=jnp.zeros((b, ctrl.planner.horizon, N_CTRL)),
+                     key=keys[:, 0], goal=_goal(ctrl, model, episodes),
+                     pred_x=jnp.zeros((b, d)), pred_err=jnp.zeros((b,)), pred_n=jnp.zeros((b,)),
+                     fixed=_baseline_actions(ctrl, env, episodes, keys[:, 1]),
+                     step=jnp.zeros((), jnp.int32))
+
+
+def init_tracker(b: int) -> Tracker:
+    nan = jnp.full((b,), jnp.nan)
+    final = {k: nan for k in ("pos_m", "yaw_rad", "pusher_pos_m", "pusher_yaw_rad",
+                              "finger_rad")}
+    return Tracker(done=jnp.zeros((b,), bool), t_success=jnp.full((b,), -1, jnp.int32),
+                   final=final, frames=jnp.zeros((b,), jnp.int32))
+
+
+# ---------------------------------------------------------------------------- one replan
+
+
+def _expand(ctrl: Controller, plan: Array) -> Array:
+    """[..., T, 5] plan -> [..., execute * repeat, 5] per-frame actions to execute."""
+    p = ctrl.planner
+    return jnp.repeat(plan[..., :p.execute, :], p.action_repeat, axis=-2)
+
+
+def _plan_latent(ctrl: Controller, env: Env, model: cj.Model, x0: Array, cs: CtrlState
+                 ) -> tuple[Array, Array, Array]:
+    """(plans [B, T, 5], predicted next latents [B, 2d], predicted masks [B, 2, H, W])."""
+    p = ctrl.planner
+    model_fn = latent.rollout_fn(model, p.action_repeat * env.frame_dt)
+    cost_fn = latent.cost_fn_of(model, ctrl.cost)
+
+    def one(x, goal, mean, key):
+        res = planners.plan(p, planners.make_objective(model_fn, cost_fn, x, goal), mean, key)
+        x_next = model_fn(x, res.actions[None])[0, p.execute]
+        return res.actions, x_next
+
+    plans, x_next = jax.vmap(one)(x0, cs.goal, cs.mean, cs.key)
+    return plans, x_next, latent.predicted_masks(model, x_next)
+
+
+def _plan_oracle(ctrl: Controller, env: Env, state: EnvState, cs: CtrlState) -> Array:
+    p = ctrl.planner
+    model_fn = oracle.rollout_fn(env, p.action_repeat)
+    cost_fn = oracle.cost_fn_of(ctrl.task, ctrl.cost)
+
+    def one(data, params, goal, mean, key):
+        x0 = oracle.OracleState(data=data, params=params)
+        return planners.plan(p, planners.make_objective(model_fn, cost_fn, x0, goal), mean,
+                             key).actions
+
+    return jax.vmap(one)(state.data, state.params, cs.goal, cs.mean, cs.key)
+
+
+@functools.partial(jax.jit, static_argnums=0)
+def plan_step(ctrl: Controller, env: Env, model: cj.Model | None, state: EnvState,
+              cs: CtrlState) -> tuple[Array, CtrlState, Array]:
+    """One replanning step for B episodes.
+
+    Returns:
+      (actions [B, frames_per_replan, 5] to execute, the new CtrlState, the predicted masks
+      [B, 2, H, W] of the state after them (zeros unless latent)).
+    """
+    p = ctrl.planner
+    b = state.t.shape[0]
+    h, w = env.config.render.height, env.config.render.width
+    masks = jnp.zeros((b, 2, h, w))
+    keys = jax.vmap(lambda k: jax.random.split(k))(cs.key)
+    cs = cs._replace(key=keys[:, 0])
+    if ctrl.kind == "latent":
+        x0 = cj.encode(model, envlib.observe(env, state).frames)
+        err = jnp.mean(jnp.square(x0 - cs.pred_x), axis=-1)
+        counted = (cs.step > 0).astype(jnp.float32)
+        cs = cs._replace(pred_err=cs.pred_err + counted * err, pred_n=cs.pred_n + counted)
+        plans, x_next, masks = _plan_latent(ctrl, env, model, x0, cs._replace(key=keys[:, 1]))
+        cs = cs._replace(pred_x=x_next)
+    elif ctrl.kind == "oracle":
+        plans = _plan_oracle(ctrl, env, state, cs._replace(key=keys[:, 1]))
+    if ctrl.plans:
+        actions = _expand(ctrl, plans)
+        cs = cs._replace(mean=jax.vmap(lambda a: planners.shift(a, p.execute))(plans))
+    else:
+        f = p.frames_per_replan
+        actions = jax.lax.dynamic_slice_in_dim(cs.fixed, cs.step * f, f, axis=1)
+    return actions, cs._replace(step=cs.step + 1), masks
+
+
+@functools.partial(jax.jit, static_argnums=0)
+def execute(ctrl: Controller, env: Env, state: EnvState, episodes: tasks.Episode,
+            actions: Array, tracker: Tracker) -> tuple[EnvState, Tracker]:
+    """Runs actions [B, F, 5] through the environment and scores each new frame."""
+    task = ctrl.task
+    state, _, qpos = envlib.step_many(env, state, actions)
+    t0 = state.t - actions.shape[1]
+
+    def score(tr, f):
+        pose = tasks.pose_of(env.st, qpos[f])
+        err = tasks.errors(pose, episodes.goal, episodes.yaw_period)
+        t = t0 + f + 1
+        live = ~tr.done & (t <= task.time_limit_frames)
+        ok = tasks.success(task, err) & (state.status == ro.STATUS_OK) & live
+        final = {k: jnp.where(live, err[k], v) for k, v in tr.final.items()}
+        return Tracker(done=tr.done | ok | (t >= task.time_limit_frames),
+                       t_success=jnp.where(ok, t, tr.t_success), final=final,
+                       frames=jnp.where(live, t, tr.frames)), None
+
+    tracker, _ = jax.lax.scan(score, tracker, jnp.arange(actions.shape[1]))
+    return state, tracker
+
+
+# ---------------------------------------------------------------------------- episodes
+
+
+class EpisodeOutput(NamedTuple):
+    """`run_episodes`' result: records (one JSON-ready dict per episode), plan_ms (host wall
+    time of each replanning step after the first, ms), compile_s (the first step's), and
+    video (None, or per replanning step a dict of numpy arrays of the first `video` episodes:
+    rgb [g, H, W, 3], mask_m, mask_e [g, H, W], pred [g, 2, H, W])."""
+
+    records: list
+    plan_ms: list
+    compile_s: float
+    video: list | None
+
+
+def _records(ctrl: Controller, env: Env, episodes: tasks.Episode, tracker: Tracker,
+             state: EnvState, cs: CtrlState) -> list[dict]:
+    tr = jax.tree.map(np.asarray, tracker)
+    status, index = np.asarray(state.status), np.asarray(episodes.index)
+    goal_dist = np.asarray(episodes.goal_dist)
+    pred = np.asarray(cs.pred_err) / np.maximum(np.asarray(cs.pred_n), 1)
+    dt = env.frame_dt
+    out = []
+    for i in range(index.shape[0]):
+        ok = bool(tr.t_success[i] >= 0)
+        f = {k: float(v[i]) for k, v in tr.final.items()}
+        out.append({
+            "index": int(index[i]), "success": ok,
+            "time_to_success_s": float(tr.t_success[i] * dt) if ok else None,
+            "frames": int(tr.frames[i]), "status": int(status[i]),
+            "final_pos_err_m": f["pos_m"], "final_yaw_err_deg": math.degrees(f["yaw_rad"]),
+            "final_pusher_pos_err_m": f["pusher_pos_m"],
+            "final_pusher_yaw_err_deg": math.degrees(f["pusher_yaw_rad"]),
+            "final_finger_err_deg": math.degrees(f["finger_rad"]),
+            "goal_dist_m": float(goal_dist[i]),
+            "pred_err": float(pred[i]) if ctrl.kind == "latent" else None,
+        })
+    return out
+
+
+def run_episodes(env: Env, ctrl: Controller, episodes: tasks.Episode, key: PRNGKey, *,
+                 model: cj.Model | None = None, video: int = 0,
+                 on_step: Callable[[int], None] | None = None) -> EpisodeOutput:
+    """Runs B episodes in closed loop, batched (host loop over replanning steps).
+
+    Args:
+      env: from control.env.make_env.
+      ctrl: the Controller.
+      episodes: tasks.Episode [B].
+      key: PRNG key of the planners' and baselines' noise.
+      model: the cj.Model of a latent controller (else None).
+      video: keep the frames of the first `video` episodes for videos.
+      on_step: called with the number of replanning steps done (progress).
+
+    Returns:
+      EpisodeOutput.
+
+    Raises:
+      ValueError: a latent controller without a model, or a model whose frames do not match
+        the environment's.
+    """
+    if ctrl.kind == "latent":
+        if not isinstance(model, cj.Model):
+            raise ValueError("model: a latent controller needs a contactjax.Model, got "
+                             f"{type(model).__name__}")
+        if tuple(model.frame_shape) != env.frame_shape:
+            raise ValueError(f"model: its frames are {tuple(model.frame_shape)} (K, H, W, C) "
+                             f"but the environment renders {env.frame_shape}")
+    else:
+        model = None
+    b = int(episodes.index.shape[0])
+    state, _ = envlib.reset_to(env, episodes.start)
+    cs = init_controller(ctrl, env, model, episodes, key)
+    tracker = init_tracker(b)
+    plan_ms, compile_s, frames = [], 0.0, []
+    g = min(video, b)
+    for r in range(ctrl.n_replans):
+        t0 = time.perf_counter()
+        actions, cs, masks = jax.block_until_ready(plan_step(ctrl, env, model, state, cs))
+        elapsed = time.perf_counter() - t0
+        if r == 0:
+            compile_s = elapsed
+        else:
+            plan_ms.append(1e3 * elapsed)
+        state, tracker = execute(ctrl, env, state, episodes, actions, tracker)
+        if g:
+            frames.append({"rgb": np.asarray(state.view.rgb[:g]),
+                           "mask_m": np.asarray(state.view.mask_m[:g]),
+                           "mask_e": np.asarray(state.view.mask_e[:g]),
+                           "pred": np.asarray(masks[:g])})
+        if on_step is not None:
+            on_step(r + 1)
+        if bool(np.all(np.asarray(tracker.done))):
+            break
+    return EpisodeOutput(records=_records(ctrl, env, episodes, tracker, state, cs),
+                         plan_ms=plan_ms, compile_s=compile_s, video=frames if g else None)
+
+
+__all__ = ["Controller", "CtrlState", "EpisodeOutput", "KINDS", "Tracker", "default_cost",
+           "execute", "init_controller", "init_tracker", "plan_step", "run_episodes"]

@@ -1,0 +1,318 @@
+"""`contactjax control`: closed-loop control episodes, their results and report.
+
+    contactjax control (--run RUN_DIR ... | --model oracle|none|random ...) [--task push,...]
+        [--planner cem,mppi,...] [--episodes N] [--seed S] [--out DIR] [--preset quick|paper]
+        [--batch B] [--gifs G] [--horizon T] [--action-repeat R] [--samples N] [--elites K]
+        [--iterations I] [--time-limit FRAMES] [--checkpoint latest|best] [--no-progress]
+
+Every model x planner x task setup runs the task's seeded evaluation set (TaskConfig) and
+writes, under --out:
+
+    episodes/<model>__<planner>__<task>/ep_00000.json    one per finished episode (atomic)
+    episodes/<...>/setup.json, batches.json              the settings; per-batch timings
+    gifs/<model>__<planner>__<task>/ep_00000.gif         the first --gifs episodes
+    results.json, report.md, success_vs_time.png         all setups found under --out
+
+A rerun resumes: finished episodes are kept, the rest run (a setup directory that holds other
+settings is an error). A learned model is anything `contactjax.load(RUN)` loads; its run's
+config.json gives the environment (sim, render, K). `--model` adds the non-learned
+controllers: oracle (the planners with MJX as the model), none (hold still), random. They use
+the first run's environment, or --preset's when no run is given, so all setups of one call
+face the same episodes.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+from pathlib import Path
+from typing import Any
+
+from contactjax.config import PLANNERS, TASKS
+
+BASELINES = {"oracle": "oracle", "none": "hold", "random": "random"}
+# --preset quick: a few short episodes with small planners, minutes on a 2-core CPU
+QUICK = dict(episodes=4, batch=4, gifs=1, time_limit=60,
+             planner=dict(horizon=4, action_repeat=3, samples=32, elites=4, iterations=3,
+                          grad_iterations=5))
+
+
+def _choices(allowed: tuple[str, ...], what: str):
+    def parse(text: str) -> tuple[str, ...]:
+        names = tuple(dict.fromkeys(s.strip() for s in text.split(",") if s.strip()))
+        bad = [n for n in names if n not in allowed]
+        if bad or not names:
+            raise argparse.ArgumentTypeError(f"unknown {what} {bad or text!r}; expected a "
+                                             f"comma-separated subset of {list(allowed)}")
+        return names
+
+    return parse
+
+
+def add_control_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
+    """Adds the arguments of `contactjax control` to `parser` (a sub-parser); returns it."""
+    from contactjax.config import PRESETS
+    from contactjax.train.commands import positive_int, seed_int
+
+    parser.add_argument("--run", action="append", default=[], type=str, metavar="RUN",
+                        help="a trained model (a run directory, or a name contactjax.load "
+                             "knows); repeatable")
+    parser.add_argument("--model", action="append", default=[], choices=sorted(BASELINES),
+                        help="a non-learned controller: oracle (MJX as the model), none (hold "
+                             "still), random; repeatable")
+    parser.add_argument("--task", type=_choices(TASKS, "task(s)"), default=("push",),
+                        help=f"comma-separated tasks from {','.join(TASKS)} (default push)")
+    parser.add_argument("--planner", type=_choices(PLANNERS, "planner(s)"), default=("cem",),
+                        help=f"comma-separated planners from {','.join(PLANNERS)} (default cem)")
+    parser.add_argument("--episodes", type=positive_int, default=None,
+                        help="episodes of each evaluation set (default 100; quick: 4)")
+    parser.add_argument("--seed", type=seed_int, default=0,
+                        help="seed of the evaluation sets and the planners' noise")
+    parser.add_argument("--out", type=Path, default=Path("runs/control"),
+                        help="output directory (default runs/control)")
+    parser.add_argument("--preset", choices=sorted(PRESETS), default="paper",
+                        help="quick: a few short episodes, small planners; also the "
+                             "environment when no --run is given (default paper)")
+    parser.add_argument("--checkpoint", choices=("latest", "best"), default="latest",
+                        help="which checkpoint of each run to load")
+    parser.add_argument("--batch", type=positive_int, default=None,
+                        help="episodes run together (default 16; quick: 4)")
+    parser.add_argument("--gifs", type=int, default=None,
+                        help="episodes per setup written as GIFs (default 2; quick: 1)")
+    for name, what in (("horizon", "planned actions"), ("action-repeat", "frames per action"),
+                       ("samples", "CEM/MPPI samples"), ("elites", "CEM/MPPI elites"),
+                       ("iterations", "CEM/MPPI iterations"),
+                       ("grad-iterations", "gradient steps"),
+                       ("time-limit", "episode length in frames")):
+        parser.add_argument(f"--{name}", type=positive_int, default=None,
+                            help=f"{what} (default: PlannerConfig's / TaskConfig's)")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    return parser
+
+
+# ---------------------------------------------------------------------------- settings
+
+
+@dataclasses.dataclass(frozen=True)
+class Setup:
+    """One model x planner x task: name (directory), model (display), model_kind, kind
+    (closed_loop.Controller.kind), planner (kind or "-"), task (TaskConfig)."""
+
+    name: str
+    model: str
+    model_kind: str
+    kind: str
+    planner: str
+    task: Any
+
+
+def _settings(args: argparse.Namespace) -> tuple[Any, Any, int, int]:
+    """(PlannerConfig without kind, the task overrides, batch, gifs) of the arguments."""
+    from contactjax.config import PlannerConfig
+
+    quick = args.preset == "quick"
+    pl = dict(QUICK["planner"]) if quick else {}
+    for field, value in (("horizon", args.horizon), ("action_repeat", args.action_repeat),
+                         ("samples", args.samples), ("elites", args.elites),
+                         ("iterations", args.iterations),
+                         ("grad_iterations", args.grad_iterations)):
+        if value is not None:
+            pl[field] = value
+    planner = PlannerConfig(**pl)
+    task = {"seed": args.seed}
+    if args.episodes is not None or quick:
+        task["episodes"] = args.episodes or QUICK["episodes"]
+    if args.time_limit is not None or quick:
+        task["time_limit_frames"] = args.time_limit or QUICK["time_limit"]
+    batch = args.batch or (QUICK["batch"] if quick else 16)
+    gifs = args.gifs if args.gifs is not None else (QUICK["gifs"] if quick else 2)
+    if gifs < 0:
+        raise ValueError(f"--gifs: expected an integer >= 0, got {gifs}")
+    return planner, task, batch, gifs
+
+
+def _load_learned(run: str, which: str, fallback: Any) -> tuple[Any, Any, str]:
+    """(Model, its Config, name) of a --run: the run directory's config.json, else the
+    preset's when it describes the model (e.g. a model loaded by name)."""
+    import contactjax as cj
+    from contactjax.config import Config
+    from contactjax.model.model import ModelSpec
+
+    model = cj.load(run, which)
+    cfg_file = Path(run) / "config.json"
+    config = Config.load(cfg_file) if cfg_file.is_file() else fallback
+    if ModelSpec.from_config(config).frame_shape != tuple(model.frame_shape):
+        raise ValueError(f"--run {run}: the model's frames {tuple(model.frame_shape)} do not "
+                         f"match the environment's {ModelSpec.from_config(config).frame_shape}")
+    name = Path(run).name or str(run)
+    return model, config, name
+
+
+def _env_config(configs: list[Any], fallback: Any) -> Any:
+    """The one environment every setup shares (runs must agree on sim, render and K)."""
+    if not configs:
+        return fallback
+    first = configs[0]
+    for c in configs[1:]:
+        if (c.sim, c.render, c.data.K, c.data.stride) != (first.sim, first.render, first.data.K,
+                                                          first.data.stride):
+            raise ValueError("--run: the runs were trained on different scenes or frames "
+                             "(sim, render, data.K, data.stride differ); control them in "
+                             "separate calls")
+    return first
+
+
+def _setups(args, learned: list[tuple[Any, Any, str]], task_over: dict) -> list[Setup]:
+    from contactjax.config import TaskConfig
+
+    out = []
+    for t in args.task:
+        task = TaskConfig(name=t, **task_over)
+        for model, _, name in learned:
+            for p in args.planner:
+                out.append(Setup(f"{name}__{p}__{t}", name, model.spec.model.kind, "latent", p,
+                                 task))
+        for m in args.model:
+            kind = BASELINES[m]
+            for p in (args.planner if kind == "oracle" else ("-",)):
+                out.append(Setup(f"{m}__{p if p != '-' else 'none'}__{t}", m, kind, kind, p,
+                                 task))
+    return out
+
+
+# ---------------------------------------------------------------------------- running
+
+
+def _setup_record(setup: Setup, ctrl: Any, env_config: Any) -> dict:
+    from contactjax.config import to_dict
+
+    return {"model": setup.model, "model_kind": setup.model_kind, "planner": setup.planner,
+            "task": setup.task.name, "task_config": to_dict(setup.task),
+            "planner_config": to_dict(ctrl.planner) if setup.planner != "-" else None,
+            "cost_config": to_dict(ctrl.cost), "time_limit_s":
+                setup.task.time_limit_frames * env_config.sim.frame_dt,
+            "frames_per_replan": ctrl.planner.frames_per_replan,
+            "env": {"sim": to_dict(env_config.sim), "render": to_dict(env_config.render),
+                    "K": env_config.data.K, "stride": env_config.data.stride}}
+
+
+def _check_setup_file(d: Path, record: dict) -> None:
+    from contactjax._files import atomic_write_text
+
+    f = d / "setup.json"
+    if f.is_file():
+        old = json.loads(f.read_text())
+        if old != json.loads(json.dumps(record)):
+            raise ValueError(f"--out: {d} holds episodes of other settings ({f}); use another "
+                             "--out or remove that directory")
+    else:
+        d.mkdir(parents=True, exist_ok=True)
+        atomic_write_text(f, json.dumps(record, indent=2))
+
+
+def _run_setup(setup: Setup, env: Any, episodes: Any, model: Any, args, planner: Any,
+               batch: int, gifs: int, bar: Any) -> None:
+    """Runs the missing episodes of one setup, batch by batch, writing each when done."""
+    import jax
+    import numpy as np
+
+    from contactjax._files import atomic_write_text
+    from contactjax.control import closed_loop, report, tasks
+
+    ctrl = closed_loop.Controller(
+        kind=setup.kind, task=setup.task,
+        planner=planner if setup.planner == "-" else
+        dataclasses.replace(planner, kind=setup.planner))
+    d = args.out / "episodes" / setup.name
+    _check_setup_file(d, _setup_record(setup, ctrl, env.config))
+    todo = [i for i in range(setup.task.episodes) if not (d / f"ep_{i:05d}.json").is_file()]
+    bar.update(setup.task.episodes - len(todo))
+    timings = _read_json(d / "batches.json", [])
+    for start in range(0, len(todo), batch):
+        idx = np.asarray(todo[start:start + batch])
+        eps = tasks.take(episodes, idx)
+        out = closed_loop.run_episodes(
+            env, ctrl, eps, jax.random.fold_in(jax.random.key(args.seed), 1), model=model,
+            video=int(np.sum(idx < gifs)), on_step=None)
+        fps = 1.0 / (ctrl.planner.frames_per_replan * env.frame_dt)
+        for j, i in enumerate(idx[:int(np.sum(idx < gifs))]):
+            frames = report.episode_frames(out.video, j, np.asarray(eps.goal_mask_m[j]),
+                                           np.asarray(eps.goal_mask_e[j]), setup.task.name)
+            report.write_gif(args.out / "gifs" / setup.name / f"ep_{i:05d}.gif", frames,
+                             fps=fps, scale=max(1, 128 // env.config.render.width))
+        timings.append({"batch": len(idx), "plan_ms": out.plan_ms,
+                        "compile_s": out.compile_s, "episodes": idx.tolist()})
+        atomic_write_text(d / "batches.json", json.dumps(timings))
+        for rec in out.records:
+            atomic_write_text(d / f"ep_{rec['index']:05d}.json", json.dumps(rec))
+        bar.update(len(idx))
+
+
+def _read_json(path: Path, default: Any) -> Any:
+    return json.loads(path.read_text()) if path.is_file() else default
+
+
+def collect(out: Path) -> list[dict]:
+    """The summaries of every setup directory under out/episodes (complete or not)."""
+    from contactjax.control import report
+
+    summaries = []
+    for d in sorted((out / "episodes").glob("*/")):
+        setup = _read_json(d / "setup.json", None)
+        records = [json.loads(p.read_text()) for p in sorted(d.glob("ep_*.json"))]
+        if setup is None or not records:
+            continue
+        keep = {k: setup[k] for k in ("model", "model_kind", "planner", "task", "time_limit_s",
+                                      "frames_per_replan")}
+        s = report.summarize(records, _read_json(d / "batches.json", []), keep)
+        s["complete"] = len(records) == setup["task_config"]["episodes"]
+        summaries.append(s)
+    return summaries
+
+
+def control_command(args: argparse.Namespace) -> int:
+    """Runs `contactjax control`; returns 0 (ValueError for bad arguments: the CLI prints it)."""
+    from tqdm.auto import tqdm
+
+    from contactjax.config import preset
+    from contactjax.control import env as envlib
+    from contactjax.control import report, tasks
+
+    if not args.run and not args.model:
+        raise ValueError("give --run RUN (a trained model) and/or --model oracle|none|random")
+    planner, task_over, batch, gifs = _settings(args)
+    fallback = preset(args.preset)
+    learned = [_load_learned(r, args.checkpoint, fallback) for r in args.run]
+    names = [n for _, _, n in learned]
+    if len(set(names)) != len(names):
+        raise ValueError(f"--run: two runs share a name {names}; give distinct directories")
+    env_config = _env_config([c for _, c, _ in learned], fallback)
+    setups = _setups(args, learned, task_over)
+    env = envlib.make_env(env_config)
+    models = {n: m for m, _, n in learned}
+    total = sum(s.task.episodes for s in setups)
+    bar = tqdm(total=total, unit="episode", desc="control", disable=args.no_progress)
+    sets: dict[Any, Any] = {}
+    for s in setups:
+        if s.task not in sets:
+            bar.set_postfix_str(f"goals for {s.task.name}")
+            sets[s.task] = tasks.evaluation_set(env, s.task)
+        bar.set_postfix_str(s.name)
+        _run_setup(s, env, sets[s.task], models.get(s.model), args, planner, batch, gifs, bar)
+    bar.close()
+    summaries = collect(args.out)
+    path = report.write_report(args.out, summaries, notes=[
+        f"Environment: {env_config.render.width}x{env_config.render.height} frames, K = "
+        f"{env_config.data.K}, frame interval {env_config.sim.frame_dt * 1e3:.0f} ms."])
+    for s in summaries:
+        lo, hi = s["success_rate_ci95"]
+        print(f"{report.label(s)}: success {s['successes']}/{s['episodes']} "
+              f"({s['success_rate']:.2f}, 95% [{lo:.2f}, {hi:.2f}])"
+              + ("" if s["complete"] else " (incomplete)"), file=sys.stdout)
+    print(f"report: {path}")
+    return 0
+
+
+__all__ = ["add_control_arguments", "collect", "control_command"]
