@@ -175,7 +175,7 @@ def init_controller(ctrl: Controller, env: Env, model: cj.Model | None,
 
 
 def init_tracker(b: int) -> Tracker:
-    nan = jnp.full((b,), jnp.nan)
+    nan = jnp.full((b,), jnp.nan, jnp.float32)
     final = {k: nan for k in ("pos_m", "yaw_rad", "pusher_pos_m", "pusher_yaw_rad",
                               "finger_rad")}
     return Tracker(done=jnp.zeros((b,), bool), t_success=jnp.full((b,), -1, jnp.int32),

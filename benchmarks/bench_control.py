@@ -1,0 +1,167 @@
+"""Closed-loop control: planning latency per replanning step and episodes/s, learned vs MJX.
+
+Question: how long does one replanning step take at batch 1 (an episode's control rate: the
+issue's goal is >= 50 Hz on one H100 with the chosen CEM settings) and how many closed-loop
+episodes per second run at batch >= 64, for each planner (cem, mppi, grad, cem_grad), with a
+learned latent model and, in the same run, with MJX itself as the planner's model (the
+oracle)? The ratio is the speed-up the latent model buys (goal: >= 10x).
+
+A replanning step is `closed_loop.plan_step` for the batch: encoding the last K frames, the
+planner (every CEM / MPPI iteration one batched latent rollout of all samples), the shifted
+warm start and the decoded one-step prediction; the oracle's step runs the same planner on
+MJX frames. Episodes/s times `run_episodes` (planning and the environment: MJX physics and
+the renderer) on the push task for `episode_frames` frames, compile excluded (a first call
+with the same shapes compiles).
+
+The learned model is a fresh `init_model` of the size's preset (`--run RUN_DIR` loads a
+trained one instead): its weights change the adaptive solver's step counts, not the work per
+step, so the latency of a trained model can differ; say which was measured.
+
+    python benchmarks/bench_control.py [--size small|full] [--out FILE] [--device auto|cpu|gpu]
+                                       [--run RUN_DIR] [--planners cem,mppi] [--no-oracle]
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+if __package__ in (None, ""):  # run as a script: make the repository root importable
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import jax
+import numpy as np
+
+from benchmarks import _common as C
+
+SIZES = {
+    "small": {"preset": "quick", "batch": 4, "episode_frames": 12, "repeats": 3,
+              "planner": dict(horizon=4, action_repeat=3, samples=32, elites=4, iterations=2,
+                              grad_iterations=3)},
+    "full": {"preset": "paper", "batch": 64, "episode_frames": 24, "repeats": 20,
+             "planner": {}},  # the PlannerConfig defaults: the chosen settings
+}
+PLANNER_KINDS = ("cem", "mppi", "grad", "cem_grad")
+
+
+def _device(name: str):
+    if name == "auto":
+        return jax.devices()[0]
+    try:
+        return jax.devices(name)[0]
+    except RuntimeError as e:
+        raise ValueError(f"--device {name}: no such JAX device ({e})") from e
+
+
+def _latency(ctrl, env, model, episodes, repeats: int) -> dict[str, float]:
+    """Compile time and median wall time of one replanning step for the given episodes."""
+    from contactjax.control import closed_loop
+    from contactjax.control import env as envlib
+
+    state, _ = envlib.reset_to(env, episodes.start)
+    cs = closed_loop.init_controller(ctrl, env, model, episodes, jax.random.key(0))
+    t0 = time.perf_counter()
+    C.block(closed_loop.plan_step(ctrl, env, model, state, cs))
+    compile_s = time.perf_counter() - t0
+    t = C.time_fn(lambda: C.block(closed_loop.plan_step(ctrl, env, model, state, cs)),
+                  repeats=repeats, warmup=1)
+    return {"compile_s": compile_s, "ms": 1e3 * t["median_s"]}
+
+
+def _throughput(ctrl, env, model, episodes) -> dict[str, float]:
+    """Episodes/s of whole closed-loop episodes (a first run compiles)."""
+    from contactjax.control import closed_loop
+
+    run = lambda: closed_loop.run_episodes(env, ctrl, episodes, jax.random.key(1),  # noqa
+                                           model=model)
+    run()
+    t0 = time.perf_counter()
+    out = run()
+    wall = time.perf_counter() - t0
+    frames = sum(r["frames"] for r in out.records)
+    return {"episodes_per_s": len(out.records) / wall, "frames_per_s": frames / wall,
+            "wall_s": wall}
+
+
+def _rows_for(kind: str, name: str, ctrl_one, ctrl_many, env, model, eps1, eps_many,
+              repeats: int, device: str) -> dict[str, Any]:
+    lat = _latency(ctrl_one, env, model, eps1, repeats)
+    thr = _throughput(ctrl_many, env, model, eps_many)
+    return {"model": name, "planner": kind, "device": device, "latency_ms_b1": lat["ms"],
+            "hz_b1": 1e3 / lat["ms"], "compile_s": lat["compile_s"],
+            "batch": len(np.asarray(eps_many.index)), **thr}
+
+
+def main(argv: list[str] | None = None) -> dict[str, Any]:
+    p = C.parser(__doc__.split("\n")[0])
+    p.add_argument("--device", choices=("auto", "cpu", "gpu"), default="auto")
+    p.add_argument("--run", type=Path, default=None, help="a trained run directory")
+    p.add_argument("--planners", default=",".join(PLANNER_KINDS),
+                   help="comma-separated planners (default: all)")
+    p.add_argument("--no-oracle", action="store_true", help="skip the MJX rows")
+    args = p.parse_args(argv)
+    size = C.resolve_size(args.size)
+    sz = SIZES[size]
+    kinds = [k.strip() for k in args.planners.split(",") if k.strip()]
+    if not kinds or any(k not in PLANNER_KINDS for k in kinds):
+        p.error(f"--planners: expected names from {list(PLANNER_KINDS)}, got {args.planners!r}")
+    dev = _device(args.device)
+
+    import dataclasses
+
+    import contactjax as cj
+    from contactjax.config import PlannerConfig, TaskConfig
+    from contactjax.control import closed_loop, tasks
+    from contactjax.control import env as envlib
+
+    with jax.default_device(dev):
+        cfg = cj.Config.load(args.run / "config.json") if args.run else cj.preset(sz["preset"])
+        model = (cj.load(args.run) if args.run else
+                 cj.init_model(jax.random.key(0), cfg))
+        env = envlib.make_env(cfg)
+        task = TaskConfig(name="push", episodes=sz["batch"], time_limit_frames=sz[
+            "episode_frames"], goal_frames=20, candidates=2)
+        eps_many = tasks.evaluation_set(env, task)
+        eps1 = tasks.take(eps_many, np.arange(1))
+        base = PlannerConfig(**sz["planner"])
+        rows = []
+        for kind in kinds:
+            planner = dataclasses.replace(base, kind=kind)
+            for ctrl_kind, name in (("latent", f"learned ({cfg.model.kind})"),
+                                    ("oracle", "MJX (oracle)")):
+                if ctrl_kind == "oracle" and args.no_oracle:
+                    continue
+                ctrl = closed_loop.Controller(kind=ctrl_kind, task=task, planner=planner)
+                rows.append(_rows_for(kind, name, ctrl, ctrl, env,
+                                      model if ctrl_kind == "latent" else None, eps1, eps_many,
+                                      sz["repeats"], dev.device_kind))
+        for r in rows:
+            mjx_row = next((q for q in rows if q["planner"] == r["planner"]
+                            and q["model"].startswith("MJX")), None)
+            if mjx_row is not None and r is not mjx_row:
+                r["speedup_vs_mjx_b1"] = mjx_row["latency_ms_b1"] / r["latency_ms_b1"]
+                r["speedup_vs_mjx_eps"] = r["episodes_per_s"] / mjx_row["episodes_per_s"]
+    pl = dataclasses.asdict(base)
+    notes = [
+        f"planner settings: horizon {pl['horizon']} x {pl['action_repeat']} frames, samples "
+        f"{pl['samples']}, elites {pl['elites']}, iterations {pl['iterations']}, gradient "
+        f"steps {pl['grad_iterations']}; frame interval {cfg.sim.frame_dt * 1e3:.0f} ms",
+        f"model: {'trained, ' + str(args.run) if args.run else 'fresh init_model'} of the "
+        f"{sz['preset'] if not args.run else 'run'} config, {cfg.render.width}x"
+        f"{cfg.render.height} frames, latent_dim {cfg.model.latent_dim}, ODE "
+        f"{cfg.ode.method}",
+        f"episodes/s: push task, {sz['episode_frames']} frames per episode, batch "
+        f"{sz['batch']}",
+    ]
+    return C.report("control", rows, args.out, notes=notes,
+                    columns=["model", "planner", "device", "latency_ms_b1", "hz_b1",
+                             "speedup_vs_mjx_b1", "batch", "episodes_per_s",
+                             "speedup_vs_mjx_eps", "frames_per_s", "compile_s"])
+
+
+if __name__ == "__main__":
+    t0 = time.perf_counter()
+    main()
+    print(f"  total {time.perf_counter() - t0:.1f}s")
