@@ -18,7 +18,8 @@ trained one instead): its weights change the adaptive solver's step counts, not 
 step, so the latency of a trained model can differ; say which was measured.
 
     python benchmarks/bench_control.py [--size small|full] [--out FILE] [--device auto|cpu|gpu]
-                                       [--run RUN_DIR] [--planners cem,mppi] [--no-oracle]
+                                       [--run RUN_DIR] [--planners cem,mppi] [--ode model,rk4]
+                                       [--no-oracle]
 """
 
 from __future__ import annotations
@@ -101,12 +102,18 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     p.add_argument("--planners", default=",".join(PLANNER_KINDS),
                    help="comma-separated planners (default: all)")
     p.add_argument("--no-oracle", action="store_true", help="skip the MJX rows")
+    p.add_argument("--ode", default="model",
+                   help="comma-separated latent solvers while planning: model (its own "
+                        "ODEConfig) and/or rk4 (PlannerConfig.ode; default model)")
     args = p.parse_args(argv)
     size = C.resolve_size(args.size)
     sz = SIZES[size]
     kinds = [k.strip() for k in args.planners.split(",") if k.strip()]
     if not kinds or any(k not in PLANNER_KINDS for k in kinds):
         p.error(f"--planners: expected names from {list(PLANNER_KINDS)}, got {args.planners!r}")
+    odes = [o.strip() for o in args.ode.split(",") if o.strip()]
+    if not odes or any(o not in ("model", "rk4") for o in odes):
+        p.error(f"--ode: expected names from ['model', 'rk4'], got {args.ode!r}")
     dev = _device(args.device)
 
     import dataclasses
@@ -128,11 +135,11 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         base = PlannerConfig(**sz["planner"])
         rows = []
         for kind in kinds:
-            planner = dataclasses.replace(base, kind=kind)
-            for ctrl_kind, name in (("latent", f"learned ({cfg.model.kind})"),
-                                    ("oracle", "MJX (oracle)")):
-                if ctrl_kind == "oracle" and args.no_oracle:
-                    continue
+            runs = [("latent", f"learned ({cfg.model.kind}, ode {o})", o) for o in odes]
+            if not args.no_oracle:
+                runs.append(("oracle", "MJX (oracle)", "model"))
+            for ctrl_kind, name, ode in runs:
+                planner = dataclasses.replace(base, kind=kind, ode=ode)
                 ctrl = closed_loop.Controller(kind=ctrl_kind, task=task, planner=planner)
                 rows.append(_rows_for(kind, name, ctrl, ctrl, env,
                                       model if ctrl_kind == "latent" else None, eps1, eps_many,

@@ -648,6 +648,8 @@ class PlannerConfig:
     grad: `grad_iterations` Adam steps (lr grad_lr, cosine-decayed) on z with u = tanh(z),
     through the model's rollout gradient.
     cem_grad: cem, then grad from its plan.
+    ode: a latent model's solver while planning ("model": its own; "rk4": one RK4 step per
+    action, a fixed cost).
     """
 
     kind: str = "cem"
@@ -663,9 +665,13 @@ class PlannerConfig:
     temperature: float = 0.5
     grad_iterations: int = 20
     grad_lr: float = 0.1
+    # a latent model's solver while planning: "model" (its own ODEConfig) or "rk4" (one
+    # fixed RK4 step per planned action: no adaptive loop, a fixed cost per iteration)
+    ode: str = "model"
 
     def __post_init__(self):
         o = "PlannerConfig"
+        _check_choice(o, "ode", self.ode, {"model", "rk4"})
         _check_choice(o, "kind", self.kind, set(PLANNERS))
         _check_int(o, "horizon", self.horizon, 1, 4096)
         _check_int(o, "action_repeat", self.action_repeat, 1, 1000)

@@ -40,8 +40,8 @@ import numpy as np
 import contactjax as cj
 from contactjax._types import Array, PRNGKey
 from contactjax.config import CostConfig, PlannerConfig, TaskConfig
-from contactjax.control import latent, oracle, planners, tasks
 from contactjax.control import env as envlib
+from contactjax.control import latent, oracle, planners, tasks
 from contactjax.control.env import Env, EnvState
 from contactjax.sim import controls
 from contactjax.sim import rollout as ro
@@ -195,7 +195,7 @@ def _plan_latent(ctrl: Controller, env: Env, model: cj.Model, x0: Array, cs: Ctr
                  ) -> tuple[Array, Array, Array]:
     """(plans [B, T, 5], predicted next latents [B, 2d], predicted masks [B, 2, H, W])."""
     p = ctrl.planner
-    model_fn = latent.rollout_fn(model, p.action_repeat * env.frame_dt)
+    model_fn = latent.rollout_fn(latent.with_solver(model, p.ode), p.action_repeat * env.frame_dt)
     cost_fn = latent.cost_fn_of(model, ctrl.cost)
 
     def one(x, goal, mean, key):
@@ -254,10 +254,10 @@ def plan_step(ctrl: Controller, env: Env, model: cj.Model | None, state: EnvStat
 
 
 @functools.partial(jax.jit, static_argnums=0)
-def execute(ctrl: Controller, env: Env, state: EnvState, episodes: tasks.Episode,
+def execute(task: TaskConfig, env: Env, state: EnvState, episodes: tasks.Episode,
             actions: Array, tracker: Tracker) -> tuple[EnvState, Tracker]:
-    """Runs actions [B, F, 5] through the environment and scores each new frame."""
-    task = ctrl.task
+    """Runs actions [B, F, 5] through the environment and scores each new frame (one program
+    per task, whichever controller chose the actions)."""
     state, _, qpos = envlib.step_many(env, state, actions)
     t0 = state.t - actions.shape[1]
 
@@ -360,7 +360,7 @@ def run_episodes(env: Env, ctrl: Controller, episodes: tasks.Episode, key: PRNGK
             compile_s = elapsed
         else:
             plan_ms.append(1e3 * elapsed)
-        state, tracker = execute(ctrl, env, state, episodes, actions, tracker)
+        state, tracker = execute(ctrl.task, env, state, episodes, actions, tracker)
         if g:
             frames.append({"rgb": np.asarray(state.view.rgb[:g]),
                            "mask_m": np.asarray(state.view.mask_m[:g]),

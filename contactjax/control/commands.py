@@ -3,7 +3,8 @@
     contactjax control (--run RUN_DIR ... | --model oracle|none|random ...) [--task push,...]
         [--planner cem,mppi,...] [--episodes N] [--seed S] [--out DIR] [--preset quick|paper]
         [--batch B] [--gifs G] [--horizon T] [--action-repeat R] [--samples N] [--elites K]
-        [--iterations I] [--time-limit FRAMES] [--checkpoint latest|best] [--no-progress]
+        [--iterations I] [--grad-iterations G] [--time-limit FRAMES] [--goal-frames FRAMES]
+        [--checkpoint latest|best] [--no-progress]
 
 Every model x planner x task setup runs the task's seeded evaluation set (TaskConfig) and
 writes, under --out:
@@ -85,7 +86,9 @@ def add_control_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentP
                        ("samples", "CEM/MPPI samples"), ("elites", "CEM/MPPI elites"),
                        ("iterations", "CEM/MPPI iterations"),
                        ("grad-iterations", "gradient steps"),
-                       ("time-limit", "episode length in frames")):
+                       ("time-limit", "episode length in frames"),
+                       ("goal-frames", "frames of the push (or random controls) that makes "
+                                       "each goal")):
         parser.add_argument(f"--{name}", type=positive_int, default=None,
                             help=f"{what} (default: PlannerConfig's / TaskConfig's)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -126,6 +129,8 @@ def _settings(args: argparse.Namespace) -> tuple[Any, Any, int, int]:
         task["episodes"] = args.episodes or QUICK["episodes"]
     if args.time_limit is not None or quick:
         task["time_limit_frames"] = args.time_limit or QUICK["time_limit"]
+    if args.goal_frames is not None:
+        task["goal_frames"] = args.goal_frames
     batch = args.batch or (QUICK["batch"] if quick else 16)
     gifs = args.gifs if args.gifs is not None else (QUICK["gifs"] if quick else 2)
     if gifs < 0:

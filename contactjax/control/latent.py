@@ -4,9 +4,9 @@ Everything goes through the public model API (`contactjax.encode / rollout / dec
 split_state`), so the gated residual model and the black box, or any other `cj.Model`, plan
 the same way:
 
-    goal = goal_of(model, episode.goal_frames)                 # LatentGoal [B]
-    model_fn = rollout_fn(model, action_dt)                    # (x0 [D], u [N, T, A]) -> [N, T+1, D]
-    cost_fn = cost_fn_of(model, cost)                          # (x, u, goal) -> [N]
+    goal = goal_of(model, episode.goal_frames)      # LatentGoal [B]
+    model_fn = rollout_fn(model, action_dt)         # (x0 [D], u [N, T, A]) -> [N, T+1, D]
+    cost_fn = cost_fn_of(model, cost)               # (x, u, goal) -> [N]
 
 A planned action is held for `action_dt` seconds (PlannerConfig.action_repeat frames), so the
 latent ODE is solved on the planner's own time grid, one control interval per action; all N
@@ -15,6 +15,7 @@ candidate sequences are one batched solve (`cj.rollout` of x0 [N, D]).
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Callable
 from typing import NamedTuple
 
@@ -40,6 +41,18 @@ def goal_of(model: cj.Model, goal_frames: Array) -> LatentGoal:
     x = cj.encode(model, goal_frames)
     dec = cj.decode(model, x)
     return LatentGoal(x=x, mask_m=dec.mask_m, mask_e=dec.mask_e)
+
+
+def with_solver(model: cj.Model, ode: str) -> cj.Model:
+    """The model with its latent solver for planning: "model" (unchanged) or "rk4" (one RK4
+    step per control interval)."""
+    if ode == "model":
+        return model
+    if ode != "rk4":
+        raise ValueError(f"ode={ode!r} is invalid; expected 'model' or 'rk4'")
+    spec = model.spec
+    solver = dataclasses.replace(spec.ode, method="rk4", rk4_substeps=1)
+    return dataclasses.replace(model, spec=dataclasses.replace(spec, ode=solver))
 
 
 def rollout_fn(model: cj.Model, action_dt: float) -> Callable[[Array, Array], Array]:
@@ -90,4 +103,4 @@ def predicted_masks(model: cj.Model, x: Array) -> Array:
 
 
 __all__ = ["LatentGoal", "cost_fn_of", "goal_of", "predicted_masks", "rollout_fn",
-           "time_weights"]
+           "time_weights", "with_solver"]

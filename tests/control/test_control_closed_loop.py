@@ -69,7 +69,7 @@ def test_latent_controller_bookkeeping(env, tiny_model, push_episodes):
     np.testing.assert_allclose(masks[:, 1], dec.mask_e, atol=1e-5)
     np.testing.assert_array_equal(cs1.pred_n, 0.0)
     tracker = closed_loop.init_tracker(3)
-    state1, tracker = closed_loop.execute(ctrl, env, state, push_episodes, actions, tracker)
+    state1, tracker = closed_loop.execute(task, env, state, push_episodes, actions, tracker)
     _, cs2, _ = closed_loop.plan_step(ctrl, env, model, state1, cs1)
     x_obs = cj.encode(model, envlib.observe(env, state1).frames)
     np.testing.assert_allclose(cs2.pred_err, np.mean((x_obs - x1) ** 2, axis=-1), rtol=1e-3,

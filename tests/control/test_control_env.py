@@ -14,6 +14,7 @@ from contactjax.control import tasks
 from contactjax.render.labels import image_channels, render_trajectories
 from contactjax.sim import rollout as ro
 
+
 def _same_frames(got, want):
     """Depth equal to float32 round-off (the env's own kinematics pass vs the step's forward
     pass); rgb equal but for pixels on a silhouette edge that the round-off can flip."""
