@@ -4,7 +4,8 @@ Question: how long does one replanning step take at batch 1 (an episode's contro
 issue's goal is >= 50 Hz on one H100 with the chosen CEM settings) and how many closed-loop
 episodes per second run at batch >= 64, for each planner (cem, mppi, grad, cem_grad), with a
 learned latent model and, in the same run, with MJX itself as the planner's model (the
-oracle)? The ratio is the speed-up the latent model buys (goal: >= 10x).
+oracle)? The ratio is the speed-up the latent model buys (goal: >= 10x). MJX runs the
+sampling planners only: its constraint solver loop has no reverse-mode gradient.
 
 A replanning step is `closed_loop.plan_step` for the batch: encoding the last K frames, the
 planner (every CEM / MPPI iteration one batched latent rollout of all samples), the shifted
@@ -136,7 +137,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         rows = []
         for kind in kinds:
             runs = [("latent", f"learned ({cfg.model.kind}, ode {o})", o) for o in odes]
-            if not args.no_oracle:
+            if not args.no_oracle and kind not in closed_loop.GRADIENT_PLANNERS:
                 runs.append(("oracle", "MJX (oracle)", "model"))
             for ctrl_kind, name, ode in runs:
                 planner = dataclasses.replace(base, kind=kind, ode=ode)
@@ -161,6 +162,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         f"{cfg.ode.method}",
         f"episodes/s: push task, {sz['episode_frames']} frames per episode, batch "
         f"{sz['batch']}",
+        "no MJX rows for grad / cem_grad: MJX's constraint solver is a lax.while_loop, which "
+        "JAX cannot differentiate in reverse mode",
     ]
     return C.report("control", rows, args.out, notes=notes,
                     columns=["model", "planner", "device", "latency_ms_b1", "hz_b1",

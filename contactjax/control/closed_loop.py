@@ -8,6 +8,7 @@ Controllers (`Controller.kind`):
   latent  a learned model (`cj.Model`): the last K frames are encoded, the planner minimises
           the latent cost toward the encoded goal frames (control/latent.py);
   oracle  the same planner with MJX as the model and the cost on the true pose (oracle.py);
+          sampling planners only (MJX's solver loop has no reverse-mode gradient);
   hold    the do-nothing baseline: the pusher holds its start position (the centring springs'
           rest control, x / XY_REACH and y / XY_REACH; z, yaw and finger 0);
   random  the random baseline: the dataset's smooth random (OU) controls, open loop.
@@ -48,6 +49,7 @@ from contactjax.sim import rollout as ro
 from contactjax.sim.scene import N_CTRL, XY_REACH
 
 KINDS = ("latent", "oracle", "hold", "random")
+GRADIENT_PLANNERS = ("grad", "cem_grad")  # need the model's reverse-mode gradient
 
 
 def default_cost(task: str) -> CostConfig:
@@ -81,6 +83,10 @@ class Controller:
         if not isinstance(self.planner, PlannerConfig):
             raise TypeError(f"Controller.planner: expected a PlannerConfig, got "
                             f"{type(self.planner).__name__}")
+        if self.kind == "oracle" and self.planner.kind in GRADIENT_PLANNERS:
+            raise ValueError(f"Controller: the oracle cannot use the {self.planner.kind!r} "
+                             "planner: MJX's constraint solver (more than one iteration) is a "
+                             "lax.while_loop, which JAX cannot differentiate in reverse mode")
         if self.cost is None:
             object.__setattr__(self, "cost", default_cost(self.task.name))
 
@@ -374,5 +380,6 @@ def run_episodes(env: Env, ctrl: Controller, episodes: tasks.Episode, key: PRNGK
                          plan_ms=plan_ms, compile_s=compile_s, video=frames if g else None)
 
 
-__all__ = ["Controller", "CtrlState", "EpisodeOutput", "KINDS", "Tracker", "default_cost",
-           "execute", "init_controller", "init_tracker", "plan_step", "run_episodes"]
+__all__ = ["Controller", "CtrlState", "EpisodeOutput", "GRADIENT_PLANNERS", "KINDS", "Tracker",
+           "default_cost", "execute", "init_controller", "init_tracker", "plan_step",
+           "run_episodes"]

@@ -17,7 +17,8 @@ writes, under --out:
 A rerun resumes: finished episodes are kept, the rest run (a setup directory that holds other
 settings is an error). A learned model is anything `contactjax.load(RUN)` loads; its run's
 config.json gives the environment (sim, render, K). `--model` adds the non-learned
-controllers: oracle (the planners with MJX as the model), none (hold still), random. They use
+controllers: oracle (the sampling planners with MJX as the model: MJX's solver has no
+reverse-mode gradient, so it skips grad and cem_grad), none (hold still), random. They use
 the first run's environment, or --preset's when no run is given, so all setups of one call
 face the same episodes.
 """
@@ -171,6 +172,7 @@ def _env_config(configs: list[Any], fallback: Any) -> Any:
 
 def _setups(args, learned: list[tuple[Any, Any, str]], task_over: dict) -> list[Setup]:
     from contactjax.config import TaskConfig
+    from contactjax.control.closed_loop import GRADIENT_PLANNERS
 
     out = []
     for t in args.task:
@@ -181,7 +183,9 @@ def _setups(args, learned: list[tuple[Any, Any, str]], task_over: dict) -> list[
                                  task))
         for m in args.model:
             kind = BASELINES[m]
-            for p in (args.planner if kind == "oracle" else ("-",)):
+            # MJX has no reverse-mode gradient: the oracle runs the sampling planners only
+            mine = tuple(p for p in args.planner if p not in GRADIENT_PLANNERS)
+            for p in (mine if kind == "oracle" else ("-",)):
                 out.append(Setup(f"{m}__{p if p != '-' else 'none'}__{t}", m, kind, kind, p,
                                  task))
     return out
@@ -240,18 +244,19 @@ def _run_setup(setup: Setup, env: Any, episodes: Any, model: Any, args, planner:
         eps = tasks.take(episodes, idx)
         out = closed_loop.run_episodes(
             env, ctrl, eps, jax.random.fold_in(jax.random.key(args.seed), 1), model=model,
-            video=int(np.sum(idx < gifs)), on_step=None)
+            video=int(np.sum(idx < gifs)),
+            on_step=lambda r: bar.set_postfix_str(f"{setup.name} step {r}/{ctrl.n_replans}"))
         fps = 1.0 / (ctrl.planner.frames_per_replan * env.frame_dt)
         for j, i in enumerate(idx[:int(np.sum(idx < gifs))]):
             frames = report.episode_frames(out.video, j, np.asarray(eps.goal_mask_m[j]),
                                            np.asarray(eps.goal_mask_e[j]), setup.task.name)
             report.write_gif(args.out / "gifs" / setup.name / f"ep_{i:05d}.gif", frames,
                              fps=fps, scale=max(1, 128 // env.config.render.width))
+        for rec in out.records:
+            atomic_write_text(d / f"ep_{rec['index']:05d}.json", json.dumps(rec))
         timings.append({"batch": len(idx), "plan_ms": out.plan_ms,
                         "compile_s": out.compile_s, "episodes": idx.tolist()})
         atomic_write_text(d / "batches.json", json.dumps(timings))
-        for rec in out.records:
-            atomic_write_text(d / f"ep_{rec['index']:05d}.json", json.dumps(rec))
         bar.update(len(idx))
 
 
@@ -295,6 +300,9 @@ def control_command(args: argparse.Namespace) -> int:
         raise ValueError(f"--run: two runs share a name {names}; give distinct directories")
     env_config = _env_config([c for _, c, _ in learned], fallback)
     setups = _setups(args, learned, task_over)
+    if not setups:
+        raise ValueError(f"--planner {','.join(args.planner)}: the oracle runs the sampling "
+                         "planners only (cem, mppi): nothing to run")
     env = envlib.make_env(env_config)
     models = {n: m for m, _, n in learned}
     total = sum(s.task.episodes for s in setups)

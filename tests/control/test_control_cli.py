@@ -81,6 +81,7 @@ def test_control_resumes_and_refuses_other_settings(controlled, run_dir, capsys)
     (["control", "--model", "god"], "invalid choice: 'god'"),
     (["control", "--run", "/nonexistent/run"], "does not exist"),
     (["control", "--model", "none", "--episodes", "0"], "expected a positive integer"),
+    (["control", "--model", "oracle", "--planner", "grad"], "sampling planners only"),
 ])
 def test_bad_control_arguments_give_one_line_errors(capsys, argv, match):
     rc = cli.main(argv)

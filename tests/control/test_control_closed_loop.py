@@ -118,6 +118,8 @@ def test_controller_errors(env, push_episodes, cfg):
         closed_loop.Controller("mpc", TaskConfig())
     with pytest.raises(TypeError, match="Controller.task: expected a TaskConfig"):
         closed_loop.Controller("oracle", "push")
+    with pytest.raises(ValueError, match="the oracle cannot use the 'grad' planner"):
+        closed_loop.Controller("oracle", TaskConfig(), PlannerConfig(kind="grad"))
     ctrl = closed_loop.Controller("latent", TaskConfig())
     with pytest.raises(ValueError, match="a latent controller needs a contactjax.Model"):
         closed_loop.run_episodes(env, ctrl, push_episodes, jax.random.key(0))
