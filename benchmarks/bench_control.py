@@ -11,8 +11,8 @@ A replanning step is `closed_loop.plan_step` for the batch: encoding the last K 
 planner (every CEM / MPPI iteration one batched latent rollout of all samples), the shifted
 warm start and the decoded one-step prediction; the oracle's step runs the same planner on
 MJX frames. Episodes/s times `run_episodes` (planning and the environment: MJX physics and
-the renderer) on the push task for `episode_frames` frames, compile excluded (a first call
-with the same shapes compiles).
+the renderer) on the push task for `episode_frames` frames each (no early stop at success),
+compile excluded (a first call with the same shapes compiles).
 
 The learned model is a fresh `init_model` of the size's preset (`--run RUN_DIR` loads a
 trained one instead): its weights change the adaptive solver's step counts, not the work per
@@ -77,7 +77,7 @@ def _throughput(ctrl, env, model, episodes) -> dict[str, float]:
     from contactjax.control import closed_loop
 
     run = lambda: closed_loop.run_episodes(env, ctrl, episodes, jax.random.key(1),  # noqa
-                                           model=model)
+                                           model=model, stop_early=False)
     run()
     t0 = time.perf_counter()
     out = run()

@@ -324,7 +324,8 @@ def _records(ctrl: Controller, env: Env, episodes: tasks.Episode, tracker: Track
 
 def run_episodes(env: Env, ctrl: Controller, episodes: tasks.Episode, key: PRNGKey, *,
                  model: cj.Model | None = None, video: int = 0,
-                 on_step: Callable[[int], None] | None = None) -> EpisodeOutput:
+                 on_step: Callable[[int], None] | None = None,
+                 stop_early: bool = True) -> EpisodeOutput:
     """Runs B episodes in closed loop, batched (host loop over replanning steps).
 
     Args:
@@ -335,6 +336,8 @@ def run_episodes(env: Env, ctrl: Controller, episodes: tasks.Episode, key: PRNGK
       model: the cj.Model of a latent controller (else None).
       video: keep the frames of the first `video` episodes for videos.
       on_step: called with the number of replanning steps done (progress).
+      stop_early: stop when every episode is done (False: always run to the time limit, as a
+        benchmark of episodes/s should).
 
     Returns:
       EpisodeOutput.
@@ -355,7 +358,10 @@ def run_episodes(env: Env, ctrl: Controller, episodes: tasks.Episode, key: PRNGK
     b = int(episodes.index.shape[0])
     state, _ = envlib.reset_to(env, episodes.start)
     cs = init_controller(ctrl, env, model, episodes, key)
-    tracker = init_tracker(b)
+    # committed like the jitted steps' outputs, so that the second step reuses the first's
+    # program (jit's cache tells committed from uncommitted arrays)
+    device = next(iter(jax.tree.leaves(env.mx)[0].devices()))
+    state, cs, tracker = jax.device_put((state, cs, init_tracker(b)), device)
     plan_ms, compile_s, frames = [], 0.0, []
     g = min(video, b)
     for r in range(ctrl.n_replans):
@@ -374,7 +380,7 @@ def run_episodes(env: Env, ctrl: Controller, episodes: tasks.Episode, key: PRNGK
                            "pred": np.asarray(masks[:g])})
         if on_step is not None:
             on_step(r + 1)
-        if bool(np.all(np.asarray(tracker.done))):
+        if stop_early and bool(np.all(np.asarray(tracker.done))):
             break
     return EpisodeOutput(records=_records(ctrl, env, episodes, tracker, state, cs),
                          plan_ms=plan_ms, compile_s=compile_s, video=frames if g else None)

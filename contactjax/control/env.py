@@ -182,6 +182,18 @@ def _step_one(env: Env, s: EnvState, action: Array) -> EnvState:
                     status=s.status | ro.status_flags(env.st, d.qpos, d.qvel))
 
 
+# one program each (eagerly, a vmapped step would dispatch hundreds of primitives one by one);
+# inside a caller's jit they are inlined
+@jax.jit
+def _reset_batch(env: Env, start: ro.TrajParams) -> EnvState:
+    return jax.vmap(functools.partial(_reset_one, env))(start)
+
+
+@jax.jit
+def _step_batch(env: Env, state: EnvState, action: Array) -> EnvState:
+    return jax.vmap(functools.partial(_step_one, env))(state, action)
+
+
 # ---------------------------------------------------------------------------- the public API
 
 
@@ -208,7 +220,7 @@ def reset_to(env: Env, start: ro.TrajParams) -> tuple[EnvState, Obs]:
       ValueError: start.qpos0 is not [B, nq].
     """
     _check_start(env, start)
-    state = jax.vmap(functools.partial(_reset_one, env))(start._replace(plan=None))
+    state = _reset_batch(env, start._replace(plan=None))
     return state, _obs(env, state.history, state.contact)
 
 
@@ -243,7 +255,7 @@ def step(env: Env, state: EnvState, action: Array) -> tuple[EnvState, Obs]:
     b = int(np.shape(state.t)[0])
     if tuple(np.shape(action)) != (b, N_CTRL):
         raise ValueError(f"action: expected shape [B={b}, {N_CTRL}], got {np.shape(action)}")
-    state = jax.vmap(functools.partial(_step_one, env))(state, jnp.asarray(action, jnp.float32))
+    state = _step_batch(env, state, jnp.asarray(action, jnp.float32))
     return state, _obs(env, state.history, state.contact)
 
 
