@@ -95,6 +95,23 @@ def test_latent_cost_matches_its_formula(tiny_model):
     np.testing.assert_allclose(got, want, rtol=1e-5)
 
 
+def test_mask_cost_adds_the_decoded_mask_difference(tiny_model):
+    model = tiny_model
+    rng = np.random.default_rng(1)
+    n, t, d = 3, 2, model.spec.latent_dim
+    x = jnp.asarray(rng.standard_normal((n, t + 1, 2 * d)), jnp.float32)
+    u = jnp.asarray(rng.uniform(-1, 1, (n, t, 5)), jnp.float32)
+    gm, ge = (jnp.asarray(rng.uniform(0, 1, (16, 16)), jnp.float32) for _ in range(2))
+    goal = latent.LatentGoal(x=jnp.zeros(2 * d), mask_m=gm, mask_e=ge)
+    cost = CostConfig(w_m=0.5, w_e=1.0, mask_weight=2.0)
+    with_mask = latent.cost_fn_of(model, cost)(x, u, goal)
+    without = latent.cost_fn_of(model, CostConfig(w_m=0.5, w_e=1.0))(x, u, goal)
+    dec = cj.decode(model, x[:, -1])
+    want = 2.0 * (0.5 * np.mean((np.asarray(dec.mask_m) - np.asarray(gm)) ** 2, axis=(1, 2))
+                  + np.mean((np.asarray(dec.mask_e) - np.asarray(ge)) ** 2, axis=(1, 2)))
+    np.testing.assert_allclose(with_mask - without, want, rtol=1e-4)
+
+
 def test_oracle_pose_cost():
     task = TaskConfig(name="push_pose", pos_tol_m=0.02, yaw_tol_deg=15.0)
     cost = CostConfig(w_m=0.5, w_e=1.0)

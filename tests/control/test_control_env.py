@@ -73,6 +73,14 @@ def test_goals_are_reachable_by_construction(env, push_task, push_episodes, step
     assert np.all(np.asarray(ep.goal_mask_e).sum(axis=(1, 2)) > 0)
 
 
+def test_reset_from_a_key_samples_the_tasks_episodes(env, push_task, push_episodes):
+    """reset(env, key, task, B) = the episodes sample_episodes draws from that key, started."""
+    state, obs, eps = envlib.reset(env, jax.random.key(push_task.seed), push_task, 3)
+    jax.tree.map(np.testing.assert_array_equal, eps, push_episodes)
+    np.testing.assert_array_equal(state.data.qpos, push_episodes.start.qpos0)
+    assert obs.frames.shape == (3, 3, 16, 16, 4) and not np.asarray(obs.contact).any()
+
+
 def test_evaluation_set_is_seeded(env, push_task, push_episodes):
     again = tasks.evaluation_set(env, push_task)
     jax.tree.map(np.testing.assert_array_equal, again, push_episodes)
