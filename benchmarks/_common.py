@@ -28,6 +28,46 @@ def parser(description: str) -> argparse.ArgumentParser:
     return p
 
 
+def _t_of_meshes() -> Any:
+    """The T of `config.SHAPES` with its two boxes as convex mesh parts (8 vertices each, files
+    in the temporary directory) at the fixed size 0.04 m: what MJX's mesh collisions cost."""
+    import tempfile
+
+    import trimesh
+
+    from contactjax.config import SHAPES, ObjectConfig, PartConfig
+
+    folder = Path(tempfile.gettempdir()) / "contactjax-bench-t-mesh"
+    folder.mkdir(exist_ok=True)
+    parts = []
+    for k, p in enumerate(SHAPES["T"]):
+        path = folder / f"t_part{k}.stl"
+        trimesh.creation.box(extents=[2 * x for x in p.size]).export(path)
+        parts.append(PartConfig("mesh", pos=p.pos, mesh_file=str(path)))
+    return ObjectConfig(kind="compound", parts=tuple(parts), size_range=(0.04, 0.04))
+
+
+def object_configs(text: str) -> dict[str, Any]:
+    """{name: ObjectConfig} of `--objects`, comma-separated names: "box" (SimConfig's default
+    object), "sphere", "capsule", a compound shape of `config.SHAPES` ("T", "L"), or "T-mesh"
+    (the T made of two convex mesh parts).
+
+    Raises:
+      ValueError: an unknown name, or none.
+    """
+    from contactjax.config import SHAPES, ObjectConfig
+
+    known = {"box": ObjectConfig, "sphere": lambda: ObjectConfig(kind="sphere"),
+             "capsule": lambda: ObjectConfig(kind="capsule"), "T-mesh": _t_of_meshes,
+             **{k: (lambda k=k: ObjectConfig(kind="compound", shape=k)) for k in SHAPES}}
+    names = [n.strip() for n in text.split(",") if n.strip()]
+    bad = [n for n in names if n not in known]
+    if bad or not names:
+        raise ValueError(f"--objects {text!r}: expected comma-separated names from "
+                         f"{sorted(known)}")
+    return {n: known[n]() for n in names}
+
+
 def resolve_size(size: str | None) -> str:
     """'full' on an accelerator, 'small' on CPU, unless asked."""
     if size is not None:
@@ -90,6 +130,24 @@ def time_fn(fn: Callable[[], Any], *, repeats: int = 10, warmup: int = 2,
         fn()
         times.append(time.perf_counter() - t0)
     return {"median_s": statistics.median(times), "min_s": min(times), "n": len(times)}
+
+
+def time_interleaved(fns: dict[str, Callable[[], Any]], *, repeats: int = 10, warmup: int = 1,
+                     min_time: float = 0.0) -> dict[str, dict[str, float]]:
+    """`time_fn` for several functions called in turn (a, b, a, b, ...), so that a change in
+    the machine's load during the run falls on all of them alike; each `fn()` must block."""
+    for _ in range(warmup):
+        for fn in fns.values():
+            fn()
+    times: dict[str, list[float]] = {k: [] for k in fns}
+    start = time.perf_counter()
+    while len(next(iter(times.values()))) < repeats or time.perf_counter() - start < min_time:
+        for k, fn in fns.items():
+            t0 = time.perf_counter()
+            fn()
+            times[k].append(time.perf_counter() - t0)
+    return {k: {"median_s": statistics.median(v), "min_s": min(v), "n": len(v)}
+            for k, v in times.items()}
 
 
 def compile_time(jitted: Callable, *args: Any, **kwargs: Any) -> tuple[Callable, float]:

@@ -31,6 +31,7 @@ from contactjax.model.api import (
     predict,
     rollout,
     save,
+    shipped_models,
     split_state,
 )
 from contactjax.ode import ODESolveError
@@ -38,5 +39,5 @@ from contactjax.ode import ODESolveError
 __all__ = [
     "Config", "Decoded", "Model", "ODESolveError", "Prediction", "Rollout", "__version__",
     "contact_probability", "decode", "encode", "init_model", "load", "param_counts", "predict",
-    "preset", "rollout", "save", "split_state",
+    "preset", "rollout", "save", "shipped_models", "split_state",
 ]

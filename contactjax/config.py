@@ -71,12 +71,115 @@ def _check_int(owner, name, value, lo=-math.inf, hi=math.inf):
     _check_range(owner, name, value, lo, hi)
 
 
+# ---------------------------------------------------------------------------- object shapes
+# The parts of compound objects, the convex decomposition of non-convex meshes and the named
+# shapes. Defined before ObjectConfig, whose defaults hold them.
+
+# MJX 3.17 has no cylinder-box, cylinder-mesh or ellipsoid-box collision (MJX-NOTES.md); the
+# pusher finger is a capsule and the table a plane, so parts are limited to what collides.
+PART_KINDS = ("box", "sphere", "capsule", "mesh")
+# Numbers in PartConfig.size per kind: box (hx, hy, hz), sphere (r,), capsule (r, half_length).
+_PART_SIZE_LEN = {"box": 3, "sphere": 1, "capsule": 2, "mesh": 0}
+MAX_PARTS = 16  # geoms of one compound object (each adds MJX collision pairs)
+
+
+@dataclass(frozen=True)
+class PartConfig:
+    """One geom of a compound object, placed in the object's layout frame.
+
+    The layout is drawn at scale 1 and the whole of it is scaled by the object's size s (metres,
+    drawn per trajectory from ObjectConfig.size_range): sizes and positions are in units of s, so
+    a box part of size (1, 0.25, 0.5) at pos (0, 0.75, 0) is a 2s x 0.5s x s box centred at
+    (0, 0.75 s, 0). The layout frame's z is up; the object rests on its lowest point.
+
+    kind: "box", "sphere", "capsule" or "mesh" (a convex mesh; MJX collides its convex hull).
+    size: box (hx, hy, hz) half extents; sphere (r,); capsule (r, half_length), axis along the
+      part's z; mesh: () (its file's vertices are in layout units).
+    pos: the part's centre (a mesh: its file's origin) in the layout frame.
+    quat: (w, x, y, z) the part's orientation in the layout frame (normalised on use).
+    mesh_file: the mesh file of a kind="mesh" part.
+    """
+
+    kind: str
+    size: tuple[float, ...] = ()
+    pos: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    quat: tuple[float, float, float, float] = (1.0, 0.0, 0.0, 0.0)
+    mesh_file: str | None = None
+
+    def __post_init__(self):
+        o = "PartConfig"
+        if self.kind not in PART_KINDS:
+            why = (f": MJX cannot collide a {self.kind} with the box/mesh geoms of this scene"
+                   if self.kind in ("cylinder", "ellipsoid") else "")
+            _fail(o, "kind", self.kind, f"one of {PART_KINDS}{why}")
+        n = _PART_SIZE_LEN[self.kind]
+        if not (isinstance(self.size, tuple) and len(self.size) == n):
+            _fail(o, "size", self.size, f"a tuple of {n} numbers for kind={self.kind!r}")
+        _check_range(o, "size", self.size, 0.0, 100.0, lo_open=True)
+        _check_vec(o, "pos", self.pos, 3)
+        _check_range(o, "pos", self.pos, -100.0, 100.0)
+        _check_vec(o, "quat", self.quat, 4)
+        if math.hypot(*self.quat) < 1e-6:
+            _fail(o, "quat", self.quat, "a non-zero quaternion (w, x, y, z)")
+        if self.kind == "mesh":
+            if not self.mesh_file:
+                _fail(o, "mesh_file", self.mesh_file, "a path to a mesh file when kind='mesh'")
+        elif self.mesh_file is not None:
+            _fail(o, "mesh_file", self.mesh_file, "None unless kind='mesh'")
+
+
+@dataclass(frozen=True)
+class DecompositionConfig:
+    """How a non-convex mesh object becomes convex parts (MJX collides a mesh as its hull).
+
+    method: "coacd" (approximate convex decomposition, Wei et al., "Approximate convex
+      decomposition for 3D meshes with collision-aware concavity and tree search", SIGGRAPH
+      2022; needs the `mesh` extra: pip install 'contactjax[mesh]'), "hull" (the mesh's convex
+      hull, one part: it fills every concavity, so only on request) or "none" (a non-convex mesh
+      is an error). A convex mesh is used as it is whatever the method.
+    max_parts: the most convex parts (CoACD merges down to it); each part is an MJX mesh geom,
+      and MJX's mesh collisions cost compile time and speed (MJX-NOTES.md).
+    threshold: CoACD's concavity threshold, in (0, 1]: smaller gives more, tighter parts.
+    max_part_vertices: vertices per part's hull (CoACD decimates down to it).
+    preprocess: CoACD's manifold pre-processing: "auto" (when the mesh is not manifold), "on",
+      "off".
+    seed: CoACD's random seed.
+    Decompositions are cached on disk (`contactjax.sim.decompose`), keyed by the mesh's content
+    and these settings.
+    """
+
+    method: str = "coacd"
+    max_parts: int = 8
+    threshold: float = 0.05
+    max_part_vertices: int = 64
+    preprocess: str = "auto"
+    seed: int = 0
+
+    def __post_init__(self):
+        o = "DecompositionConfig"
+        _check_choice(o, "method", self.method, {"coacd", "hull", "none"})
+        _check_int(o, "max_parts", self.max_parts, 1, MAX_PARTS)
+        _check_range(o, "threshold", self.threshold, 0.0, 1.0, lo_open=True)
+        _check_int(o, "max_part_vertices", self.max_part_vertices, 4, 4096)
+        _check_choice(o, "preprocess", self.preprocess, {"auto", "on", "off"})
+        _check_int(o, "seed", self.seed, 0, 2**31 - 1)
+
+
+# Named layouts for ObjectConfig(kind="compound", shape=...), in units of the object's size s:
+# a T of Push-T's proportions (a 4 x 1 bar on a 1 x 3 stem, 2s wide and 2s tall) and an L with
+# arms of unequal length (2s and 1.5s), both s thick, lying flat.
+SHAPES: dict[str, tuple[PartConfig, ...]] = {
+    "T": (PartConfig("box", (1.0, 0.25, 0.5), pos=(0.0, 0.75, 0.0)),
+          PartConfig("box", (0.25, 0.75, 0.5), pos=(0.0, -0.25, 0.0))),
+    "L": (PartConfig("box", (0.25, 1.0, 0.5), pos=(-0.75, 0.0, 0.0)),
+          PartConfig("box", (0.75, 0.25, 0.5), pos=(0.25, -0.75, 0.0))),
+}
+
+
 # ---------------------------------------------------------------------------- stage configs
 
-ObjectKind = Literal["box", "sphere", "capsule", "cylinder", "ellipsoid", "mesh"]
-# MJX 3.17 has no cylinder-box, cylinder-mesh or ellipsoid-box collision (MJX-NOTES.md); the
-# pusher finger is a capsule and the table a plane, so objects are limited to what collides.
-SUPPORTED_OBJECTS = ("box", "sphere", "capsule", "mesh")
+# what collides in MJX (PART_KINDS), alone or as the parts of a compound
+SUPPORTED_OBJECTS = (*PART_KINDS, "compound")
 
 
 @dataclass(frozen=True)
@@ -86,7 +189,14 @@ class ObjectConfig:
     size_range: half-extents in metres. box: (sx, sy, sz) half sizes drawn per axis from the
       range; sphere: radius; capsule: (radius, half-length) with the half-length drawn from
       `size_range` scaled by `capsule_aspect`; mesh: a uniform scale applied to the mesh file's
-      vertices (a mesh's scale is fixed: low == high required, MJX precomputes its convex hull).
+      vertices (a mesh's scale is fixed: low == high required, MJX precomputes its convex hull);
+      compound: the size s that scales the whole layout (`PartConfig`), one draw per trajectory,
+      so the parts keep their layout (fixed, low == high, when a part is a mesh).
+    kind="compound": one free body of several geoms, its layout named by `shape` (a key of
+      `SHAPES`: "T", "L") or given as `parts` (exactly one of the two); its mass is spread over
+      the parts by volume (uniform density) and its inertia follows from them.
+    decomposition: kind="mesh" only matters for a non-convex mesh: how it becomes convex parts
+      (then the object is a compound of mesh parts).
     """
 
     kind: str = "box"
@@ -99,9 +209,13 @@ class ObjectConfig:
     yaw_range: tuple[float, float] = (-math.pi, math.pi)
     mesh_file: str | None = None
     rgba: tuple[float, float, float, float] = (0.85, 0.35, 0.15, 1.0)
+    shape: str | None = None
+    parts: tuple[PartConfig, ...] = ()
+    decomposition: DecompositionConfig = DecompositionConfig()
 
     def __post_init__(self):
         o = "ObjectConfig"
+        self._check_layout()
         if self.kind not in SUPPORTED_OBJECTS:
             if self.kind in ("cylinder", "ellipsoid"):
                 _fail(o, "kind", self.kind,
@@ -124,6 +238,41 @@ class ObjectConfig:
                       "low == high for a mesh (its scale cannot vary per trajectory)")
         elif self.mesh_file is not None:
             _fail(o, "mesh_file", self.mesh_file, "None unless kind='mesh'")
+        if not isinstance(self.decomposition, DecompositionConfig):
+            _fail(o, "decomposition", self.decomposition, "a DecompositionConfig")
+        if self.kind == "compound" and self.fixed_size:
+            if self.size_range[0] != self.size_range[1]:
+                _fail(o, "size_range", self.size_range,
+                      "low == high for a compound with mesh parts (a mesh's scale is fixed)")
+
+    def _check_layout(self) -> None:
+        o = "ObjectConfig"
+        if self.kind != "compound":
+            if self.shape is not None or self.parts:
+                name = "shape" if self.shape is not None else "parts"
+                _fail(o, name, getattr(self, name), "unset unless kind='compound'")
+            return
+        if (self.shape is None) == (not self.parts):
+            _fail(o, "shape", self.shape,
+                  f"exactly one of shape (one of {sorted(SHAPES)}) or parts for kind='compound'")
+        if self.shape is not None:
+            _check_choice(o, "shape", self.shape, set(SHAPES))
+            return
+        if not (isinstance(self.parts, tuple)
+                and all(isinstance(p, PartConfig) for p in self.parts)):
+            _fail(o, "parts", self.parts, "a tuple of PartConfig")
+        if len(self.parts) > MAX_PARTS:
+            _fail(o, "parts", f"{len(self.parts)} parts", f"at most {MAX_PARTS} parts")
+
+    @property
+    def layout(self) -> tuple[PartConfig, ...]:
+        """A compound object's parts: SHAPES[shape] or `parts` (() for other kinds)."""
+        return SHAPES[self.shape] if self.shape is not None else self.parts
+
+    @property
+    def fixed_size(self) -> bool:
+        """Whether the object's scale cannot vary per trajectory (it is or holds a mesh)."""
+        return self.kind == "mesh" or any(p.kind == "mesh" for p in self.layout)
 
 
 @dataclass(frozen=True)
@@ -326,9 +475,24 @@ class ODEConfig:
     rk4_substeps: int = 2  # RK4 steps per save interval
     # backsolve's backward pair (contactjax.ode.solve): "bosh3" halves its cost on dense ts
     backsolve_method: Literal["dopri5", "bosh3"] = "dopri5"
+    # "fixed": steps_per_interval steps of the method's pair per control interval in one scan,
+    # the error estimate only checked (contactjax.ode.fixed); fixed_fallback redoes a solve
+    # whose estimate exceeded the tolerance adaptively.
+    stepping: Literal["adaptive", "fixed"] = "adaptive"
+    steps_per_interval: int = 1
+    fixed_fallback: bool = True
 
     def __post_init__(self):
         o = "ODEConfig"
+        _check_choice(o, "stepping", self.stepping, {"adaptive", "fixed"})
+        _check_int(o, "steps_per_interval", self.steps_per_interval, 1, 1 << 10)
+        if not isinstance(self.fixed_fallback, bool):
+            _fail(o, "fixed_fallback", self.fixed_fallback, "true or false")
+        if self.stepping == "fixed" and self.method == "rk4":
+            _fail(o, "method", self.method, "'dopri5' or 'bosh3' with stepping='fixed' (rk4 "
+                  "always steps fixed: rk4_substeps)")
+        if self.stepping == "fixed" and self.adjoint == "backsolve":
+            _fail(o, "adjoint", self.adjoint, "'checkpoint' or 'direct' with stepping='fixed'")
         _check_choice(o, "method", self.method, {"dopri5", "bosh3", "rk4"})
         _check_choice(o, "adjoint", self.adjoint, {"backsolve", "checkpoint", "direct"})
         _check_range(o, "rtol", self.rtol, 0.0, 1.0, lo_open=True)
@@ -350,7 +514,6 @@ class ModelConfig:
     mlp_depth: int = 2
     classifier_width: int = 64
     blackbox_width: int = 0  # 0: chosen to match the residual model's parameter count
-    hard_gate: bool = False  # evaluation only: gate with 1{c_hat > 0.5}
     control_dim: int = 5  # size of u (the pusher's 5 actuators)
     # Encoder input normalisation: rgb in [0, 1] -> 2 rgb - 1; depth (m) -> (d - centre) / scale.
     depth_center: float = 0.8
@@ -471,6 +634,97 @@ class Config:
         return cls.from_json(Path(path).read_text())
 
 
+# ---------------------------------------------------------------------------- evaluation
+
+# The classical latent-space baselines of contactjax.eval.baselines.
+BASELINE_KINDS = ("hold", "dmdc", "edmdc", "sindyc")
+
+
+@dataclass(frozen=True)
+class OODConfig:
+    """Object ranges of the out-of-distribution split; None keeps the training range.
+
+    The defaults lie outside `ObjectConfig`'s defaults (size 0.03-0.05 m, mass 0.1-0.3 kg,
+    friction 0.4-0.8): larger, heavier, grippier and slipperier objects.
+    """
+
+    size_range: tuple[float, float] | None = (0.05, 0.065)
+    mass_range: tuple[float, float] | None = (0.35, 0.6)
+    friction_range: tuple[float, float] | None = (0.15, 0.3)
+
+    def __post_init__(self):
+        o = "OODConfig"
+        if self.size_range is not None:
+            _check_pair(o, "size_range", self.size_range, 0.005, 0.5, lo_open=True)
+        if self.mass_range is not None:
+            _check_pair(o, "mass_range", self.mass_range, 0.0, 100.0, lo_open=True)
+        if self.friction_range is not None:
+            _check_pair(o, "friction_range", self.friction_range, 0.0, 5.0, lo_open=True)
+
+
+@dataclass(frozen=True)
+class EvalConfig:
+    """What `contactjax.eval` measures.
+
+    horizon_s: longest rollout horizon (simulated seconds) of the simulated held-out splits;
+      their windows have H = ceil(horizon_s / (stride * frame_dt)) intervals.
+    n_traj: held-out trajectories per split; starts_per_traj: windows per trajectory (evenly
+      spaced over the training windows' start range). batch_size: windows per jitted call.
+    fit_traj: training-distribution trajectories for the probe and the baselines (rounded up
+      to whole sim chunks of DataConfig.shard_traj); fit_starts: windows per fit trajectory.
+    baselines: which of BASELINE_KINDS to fit in each model's latent space ("hold":
+      persistence x(t) = x(t_0)); edmd_dictionary: eDMDc's "poly" (degree-2 monomials) or
+      "rbf" (64 Gaussians at k-means centres); sindy_select: pick SINDYc's degree and threshold
+      on held-out training windows instead of fitting its defaults.
+    probe: fit the linear pose probe (object / pusher pose from the latents).
+    hard_gate: also roll the residual model out with the hard gate 1{c_hat > 0.5}.
+    ood: the OOD split's ranges (None: no OOD split).
+    max_steps_per_interval: the ODE step budget of a rollout is at least this many steps per
+      frame interval (the trained config's budget is sized for its training horizon).
+    video: write one GIF per model kind of the first held-out window.
+    """
+
+    horizon_s: float = 2.0
+    n_traj: int = 32
+    starts_per_traj: int = 1
+    batch_size: int = 16
+    fit_traj: int = 32
+    fit_starts: int = 4
+    baselines: tuple[str, ...] = BASELINE_KINDS
+    edmd_dictionary: Literal["poly", "rbf"] = "poly"
+    sindy_select: bool = True
+    probe: bool = True
+    hard_gate: bool = True
+    ood: OODConfig | None = OODConfig()
+    max_steps_per_interval: int = 16
+    video: bool = True
+
+    def __post_init__(self):
+        o = "EvalConfig"
+        _check_range(o, "horizon_s", self.horizon_s, 0.0, 600.0, lo_open=True)
+        _check_int(o, "n_traj", self.n_traj, 1, 1 << 20)
+        _check_int(o, "starts_per_traj", self.starts_per_traj, 1, 1 << 16)
+        _check_int(o, "batch_size", self.batch_size, 1, 1 << 20)
+        _check_int(o, "fit_traj", self.fit_traj, 1, 1 << 20)
+        _check_int(o, "fit_starts", self.fit_starts, 1, 1 << 16)
+        _check_int(o, "max_steps_per_interval", self.max_steps_per_interval, 1, 1 << 16)
+        if not (isinstance(self.baselines, tuple) and set(self.baselines) <= set(BASELINE_KINDS)
+                and len(set(self.baselines)) == len(self.baselines)):
+            _fail(o, "baselines", self.baselines,
+                  f"a tuple of distinct names from {BASELINE_KINDS}")
+        _check_choice(o, "edmd_dictionary", self.edmd_dictionary, {"poly", "rbf"})
+        for name in ("sindy_select", "probe", "hard_gate", "video"):
+            if not isinstance(getattr(self, name), bool):
+                _fail(o, name, getattr(self, name), "True or False")
+        if self.ood is not None and not isinstance(self.ood, OODConfig):
+            _fail(o, "ood", self.ood, "an OODConfig or None")
+
+    @property
+    def needs_fit(self) -> bool:
+        """Whether anything is fitted on training windows (the probe or a baseline)."""
+        return self.probe or bool(self.baselines)
+
+
 # ---------------------------------------------------------------------------- JSON round trip
 
 
@@ -496,12 +750,28 @@ def from_dict(cls: type[_C], data: Mapping[str, Any]) -> _C:
         raise ValueError(f"{cls.__name__}: expected a JSON object, got {type(data).__name__}")
     hints = typing.get_type_hints(cls)
     names = {f.name for f in dataclasses.fields(cls)}
+    data = _drop_removed(cls, data)
     unknown = set(data) - names
     if unknown:
         raise ValueError(f"{cls.__name__}: unknown field(s) {sorted(unknown)}; "
                          f"valid fields are {sorted(names)}")
     kwargs = {k: _decode(hints[k], v) for k, v in data.items()}
     return cls(**kwargs)
+
+
+# Fields that older config files hold and that no longer exist, with the one value that means
+# what the code does now (any other value is refused, so no run changes meaning silently).
+_REMOVED = {("ModelConfig", "hard_gate"): (False, "pass hard_gate=True to contactjax.rollout or "
+                                                  "set EvalConfig.hard_gate")}
+
+
+def _drop_removed(cls: type, data: Mapping[str, Any]) -> Mapping[str, Any]:
+    out = dict(data)
+    for (owner, name), (same, instead) in _REMOVED.items():
+        if owner == cls.__name__ and name in out:
+            if out.pop(name) != same:
+                raise ValueError(f"{owner}.{name}={data[name]!r} is no longer a field; {instead}")
+    return out
 
 
 def _decode(tp, v):
@@ -691,22 +961,167 @@ class PlannerConfig:
         """Frames simulated between two replanning steps."""
         return self.execute * self.action_repeat
 
+# ---------------------------------------------------------------------------- perception
+# Labels from RGB-D + proprioception (contactjax/perception): a depth-noise model for simulated
+# frames and the settings of segmentation, ICP and flow.
+
+DEPTH_NOISE_PRESETS = ("none", "kinect")
+ICP_METHODS = ("point_to_plane", "point_to_point")
+ICP_ASSOCIATIONS = ("nearest", "projective")
+CONTACT_ACCELERATIONS = ("model", "fd")
+
+
+@dataclass(frozen=True)
+class DepthNoiseConfig:
+    """A depth-sensor noise model for simulated depth (perception/noise.py); off by default.
+
+    axial: sigma_z(z) = axial_a_m + axial_b_per_m * (z - axial_z0_m)^2 metres (Nguyen et al.
+      2012 for the Kinect: 0.0012 + 0.0019 (z - 0.4)^2).
+    lateral: near depth edges a pixel takes the depth of a neighbour displaced by a Gaussian of
+      std lateral_native_px * fy / native_fy_px pixels of this image (a sensor with focal length
+      native_fy_px jitters edges by lateral_native_px of its own pixels; Nguyen et al.: ~0.8).
+    dropout: each pixel is lost with probability `dropout`, an edge pixel with `edge_dropout`;
+      `n_holes` discs of radius hole_radius_px per frame are lost too.
+    quantisation: disparity steps of a structured-light sensor, a depth step of
+      disparity_step_per_m * z^2 metres (Khoshelham & Elberink 2012: 1/8 px of disparity at
+      b f = 0.075 m * 585 px gives 0.00285), then uniform steps of quant_step_m (a uint16 depth
+      map in millimetres: 0.001). 0 turns a term off.
+    """
+
+    enabled: bool = False
+    axial_a_m: float = 0.0012
+    axial_b_per_m: float = 0.0019
+    axial_z0_m: float = 0.4
+    lateral_native_px: float = 0.8
+    native_fy_px: float = 585.0
+    edge_threshold_m: float = 0.01
+    dropout: float = 0.0
+    edge_dropout: float = 0.0
+    n_holes: int = 0
+    hole_radius_px: float = 1.0
+    disparity_step_per_m: float = 0.0
+    quant_step_m: float = 0.0
+
+    def __post_init__(self):
+        o = "DepthNoiseConfig"
+        if not isinstance(self.enabled, bool):
+            _fail(o, "enabled", self.enabled, "True or False")
+        _check_range(o, "axial_a_m", self.axial_a_m, 0.0, 1.0)
+        _check_range(o, "axial_b_per_m", self.axial_b_per_m, 0.0, 1.0)
+        _check_range(o, "axial_z0_m", self.axial_z0_m, 0.0, 100.0)
+        _check_range(o, "lateral_native_px", self.lateral_native_px, 0.0, 100.0)
+        _check_range(o, "native_fy_px", self.native_fy_px, 1.0, 1e5)
+        _check_range(o, "edge_threshold_m", self.edge_threshold_m, 0.0, 10.0, lo_open=True)
+        _check_range(o, "dropout", self.dropout, 0.0, 1.0)
+        _check_range(o, "edge_dropout", self.edge_dropout, 0.0, 1.0)
+        _check_int(o, "n_holes", self.n_holes, 0, 1024)
+        _check_range(o, "hole_radius_px", self.hole_radius_px, 0.0, 1e3)
+        _check_range(o, "disparity_step_per_m", self.disparity_step_per_m, 0.0, 1.0)
+        _check_range(o, "quant_step_m", self.quant_step_m, 0.0, 1.0)
+
+
+@dataclass(frozen=True)
+class PerceptionConfig:
+    """Segmentation, ICP and flow of perception labels (contactjax/perception).
+
+    Segmentation: a point is new where it lies farther than change_threshold_m from every
+      pre-scan point in its (2 window_px + 1)^2 pixel window and in front of the pre-scan
+      surface; points within manip_tol_m of the rendered manipulator belong to it; neighbouring
+      pixels join one cluster when their depths differ by less than continuity_m; clusters of
+      fewer than min_cluster_px pixels are dropped (keep_largest: only the largest is kept);
+      fill_missing adds pixels without a depth return that touch the mask on two sides.
+    ICP: at most max_points points per frame, `icp_method` with `association`, correspondences
+      farther than max_dist_m rejected, stopped when an update moves less than tol_m and turns
+      less than tol_rad or after max_iters; fewer than min_points inliers is a failure.
+      (more object pixels than max_points are subsampled evenly).
+      point_weight adds that fraction of the point-to-point cost to point-to-plane (it keeps
+      directions that no visible plane constrains determined).
+    Pre-scan: prescan_frames noisy frames of the empty workspace, per-pixel median.
+    chunk: frames (and frame pairs) labelled per vectorized step (bounds memory).
+    Contact (recordings): |F_c| > contact_threshold_n, the finger's acceleration from its
+      dynamics model without contact ("model") or from frame-rate finite differences ("fd");
+      perception/contact.py.
+    """
+
+    change_threshold_m: float = 0.003
+    window_px: int = 1
+    manip_tol_m: float = 0.01
+    continuity_m: float = 0.03
+    min_cluster_px: int = 4
+    keep_largest: bool = False
+    fill_missing: bool = True
+    max_points: int = 256
+    icp_method: str = "point_to_plane"
+    association: str = "nearest"
+    max_iters: int = 30
+    tol_m: float = 1e-6
+    tol_rad: float = 1e-6
+    max_dist_m: float = 0.02
+    min_points: int = 6
+    point_weight: float = 0.05
+    prescan_frames: int = 16
+    chunk: int = 1024
+    contact_accel: str = "model"
+    contact_threshold_n: float = 0.1
+
+    def __post_init__(self):
+        o = "PerceptionConfig"
+        _check_range(o, "change_threshold_m", self.change_threshold_m, 0.0, 1.0, lo_open=True)
+        _check_int(o, "window_px", self.window_px, 0, 8)
+        _check_range(o, "manip_tol_m", self.manip_tol_m, 0.0, 1.0)
+        _check_range(o, "continuity_m", self.continuity_m, 0.0, 10.0, lo_open=True)
+        _check_int(o, "min_cluster_px", self.min_cluster_px, 1, 1 << 24)
+        for name in ("keep_largest", "fill_missing"):
+            if not isinstance(getattr(self, name), bool):
+                _fail(o, name, getattr(self, name), "True or False")
+        _check_int(o, "max_points", self.max_points, 8, 1 << 20)
+        _check_choice(o, "icp_method", self.icp_method, set(ICP_METHODS))
+        _check_choice(o, "association", self.association, set(ICP_ASSOCIATIONS))
+        _check_int(o, "max_iters", self.max_iters, 1, 10000)
+        _check_range(o, "tol_m", self.tol_m, 0.0, 1.0, lo_open=True)
+        _check_range(o, "tol_rad", self.tol_rad, 0.0, 1.0, lo_open=True)
+        _check_range(o, "max_dist_m", self.max_dist_m, 0.0, 10.0, lo_open=True)
+        _check_int(o, "min_points", self.min_points, 3, 1 << 20)
+        _check_range(o, "point_weight", self.point_weight, 0.0, 1e3)
+        _check_int(o, "prescan_frames", self.prescan_frames, 1, 4096)
+        _check_int(o, "chunk", self.chunk, 1, 1 << 24)
+        _check_choice(o, "contact_accel", self.contact_accel, set(CONTACT_ACCELERATIONS))
+        _check_range(o, "contact_threshold_n", self.contact_threshold_n, 0.0, 100.0,
+                     lo_open=True)
+
+
+def depth_noise_preset(name: str) -> DepthNoiseConfig:
+    """'none' (the default: off) or 'kinect' (a Kinect v1-like sensor, see DepthNoiseConfig)."""
+    if name == "none":
+        return DepthNoiseConfig()
+    if name == "kinect":
+        return DepthNoiseConfig(enabled=True, dropout=0.005, edge_dropout=0.1, n_holes=1,
+                                hole_radius_px=1.0, disparity_step_per_m=0.00285,
+                                quant_step_m=0.001)
+    raise ValueError(f"noise={name!r} is unknown; expected one of {list(DEPTH_NOISE_PRESETS)}")
+
+
+def perception_preset(noise: str) -> PerceptionConfig:
+    """The perception settings for depth of the named noise preset ('none' or 'kinect')."""
+    depth_noise_preset(noise)  # validates the name
+    if noise == "kinect":
+        return PerceptionConfig(change_threshold_m=0.008, manip_tol_m=0.015)
+    return PerceptionConfig()
+
 
 # ---------------------------------------------------------------------------- presets
 
 
-# Both presets train the contact classifier on stop-gradient latents (contact_grad="stop"),
-# the one measured departure from the proposal's joint gradient: with it the paper preset's
-# held-out contact term stops over-fitting (0.348 at step 13000 against 0.708) and every
-# held-out model term is lower (L^d 12.7x, 3.2x relative to the latents' variance), on an
-# H100; the CPU ablation at the quick models' size agrees over 2 seeds (experiments/RESULTS.md,
-# benchmarks/RESULTS.md). ModelConfig's own defaults stay the proposal's.
+# Both presets train the contact classifier on stop-gradient latents (contact_grad="stop"), the
+# one departure from the proposal's joint gradient: with it the held-out contact term stops
+# over-fitting and every held-out model term is lower (experiments/RESULTS.md). ModelConfig's
+# own defaults stay the proposal's.
 
 
 def _quick() -> Config:
     return Config(
         data=DataConfig(n_traj=32, n_frames=40, K=3, H=8, batch_size=16, shard_traj=16),
-        # 32x32 keeps the main job within ~10 minutes on a 2-core CPU (64x64: ~15-19 min).
+        # 32x32 keeps the main job within minutes on a 2-core CPU (64x64 takes about twice as long)
         render=RenderConfig(width=32, height=32, chunk=256),
         model=ModelConfig(contact_grad="stop"),
         train=TrainConfig(steps=300, steps_per_call=25, eval_every=100, checkpoint_every=100),
@@ -714,13 +1129,9 @@ def _quick() -> Config:
 
 
 def _paper() -> Config:
-    # Sized for the 30-minute goal on one GPU from measured step times (benchmarks/RESULTS.md):
-    # decoding all 41 window times costs ~4x the flops of every 8th (the decoder is ~8x the
-    # encoder per time). The residual model trains at 63.4 ms per step on an H100: all 16000
-    # steps in 18.6 min with data, compile and evaluations, its held-out total converged by
-    # step 9000 (11.7 min). The held-out set is 256 trajectories (one chunk, ~6% more
-    # simulation) and 8 batches: 8 trajectories (the default) were too few to judge it, their
-    # held-out terms moved by 5-30% between evaluations.
+    # Sized to converge within 30 minutes on one GPU (benchmarks/RESULTS.md has its times).
+    # Reconstruction at every 8th window time: the decoder costs ~8x the encoder per time. The
+    # held-out set is 256 trajectories and 8 batches: 8 trajectories were too few to judge it.
     return Config(
         data=DataConfig(n_traj=4096, n_frames=100, K=3, H=40, batch_size=256, shard_traj=256,
                         eval_traj=256),
@@ -743,9 +1154,45 @@ def preset(name: str) -> Config:
     return PRESETS[name]()
 
 
+def resolve(preset_name: str = "quick", path: str | Path | None = None,
+            overrides: Sequence[str] = ()) -> Config:
+    """The Config a command line names: the file at `path` (else the preset), then `overrides`
+    (`with_overrides`' PATH=VALUE assignments).
+
+    Raises:
+      ValueError: an unknown preset, a missing or invalid file, or a bad override; the message
+        names the option (--preset, --config, --set).
+    """
+    if path is not None:
+        path = Path(path)
+        if not path.is_file():
+            raise ValueError(f"--config: no such file {str(path)!r}")
+        try:
+            cfg = Config.load(path)
+        except (ValueError, TypeError, KeyError) as e:
+            raise ValueError(f"--config {str(path)!r}: {e}") from None
+    else:
+        try:
+            cfg = preset(preset_name)
+        except ValueError as e:
+            raise ValueError(f"--preset: {e}") from None
+    if overrides:
+        try:
+            cfg = with_overrides(cfg, overrides)
+        except (ValueError, TypeError, KeyError) as e:
+            raise ValueError(f"--set: {e}") from None
+    return cfg
+
+
 __all__ = [
     "CameraConfig", "Config", "ControlConfig", "CostConfig", "DataConfig", "LossWeights",
     "ModelConfig", "ODEConfig", "ObjectConfig", "PLANNERS", "PRESETS", "PlannerConfig",
     "RenderConfig", "SimConfig", "TASKS", "TaskConfig", "TrainConfig",
     "from_dict", "preset", "to_dict", "with_overrides",
+
+    "BASELINE_KINDS", "CameraConfig", "Config", "ControlConfig", "DataConfig",
+    "DecompositionConfig", "DepthNoiseConfig", "EvalConfig", "LossWeights", "ModelConfig",
+    "ODEConfig", "OODConfig", "ObjectConfig", "PRESETS", "PartConfig", "PerceptionConfig",
+    "RenderConfig", "SHAPES", "SimConfig", "TrainConfig", "depth_noise_preset", "from_dict",
+    "perception_preset", "preset", "resolve", "to_dict", "with_overrides",
 ]

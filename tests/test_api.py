@@ -202,8 +202,12 @@ def test_save_load_round_trip_and_train_state_layout(setup, tmp_path):
         model=dataclasses.replace(cfg.model, kind="blackbox")).to_json())
     with pytest.raises(ValueError, match=r"has no parameter params\['dynamics'\]\['f'\]"):
         cj.load(run)
-    with pytest.raises(FileNotFoundError, match="config.json does not exist"):
+    with pytest.raises(FileNotFoundError, match="missing is neither a run directory nor a "
+                                                "shipped model"):
         cj.load(tmp_path / "missing")
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(FileNotFoundError, match="config.json does not exist"):
+        cj.load(tmp_path / "empty")
     with pytest.raises(ValueError, match="config does not match model.spec"):
         cj.save(model, tmp_path / "c", cfg.replace(model=other))
 

@@ -5,7 +5,7 @@
     out.records                                                  # one dict per episode
 
 Controllers (`Controller.kind`):
-  latent  a learned model (`cj.Model`): the last K frames are encoded, the planner minimises
+  latent  a learned model (`api.Model`): the last K frames are encoded, the planner minimises
           the latent cost toward the encoded goal frames (control/latent.py);
   oracle  the same planner with MJX as the model and the cost on the true pose (oracle.py);
           sampling planners only (MJX's solver loop has no reverse-mode gradient);
@@ -38,12 +38,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-import contactjax as cj
 from contactjax._types import Array, PRNGKey
 from contactjax.config import CostConfig, PlannerConfig, TaskConfig
 from contactjax.control import env as envlib
 from contactjax.control import latent, oracle, planners, tasks
 from contactjax.control.env import Env, EnvState
+from contactjax.model import api
 from contactjax.sim import controls
 from contactjax.sim import rollout as ro
 from contactjax.sim.scene import N_CTRL, XY_REACH
@@ -156,7 +156,7 @@ def _baseline_actions(ctrl: Controller, env: Env, episodes: tasks.Episode,
     return jnp.zeros((b, 1, N_CTRL))
 
 
-def _goal(ctrl: Controller, model: cj.Model | None, episodes: tasks.Episode) -> Any:
+def _goal(ctrl: Controller, model: api.Model | None, episodes: tasks.Episode) -> Any:
     if ctrl.kind == "latent":
         return latent.goal_of(model, episodes.goal_frames)
     if ctrl.kind == "oracle":
@@ -165,7 +165,7 @@ def _goal(ctrl: Controller, model: cj.Model | None, episodes: tasks.Episode) -> 
 
 
 @functools.partial(jax.jit, static_argnums=0)
-def init_controller(ctrl: Controller, env: Env, model: cj.Model | None,
+def init_controller(ctrl: Controller, env: Env, model: api.Model | None,
                     episodes: tasks.Episode, key: PRNGKey) -> CtrlState:
     """The controller's state for B episodes (the goal encoded once, zero warm starts); each
     episode's noise comes from fold_in(key, its index)."""
@@ -197,7 +197,7 @@ def _expand(ctrl: Controller, plan: Array) -> Array:
     return jnp.repeat(plan[..., :p.execute, :], p.action_repeat, axis=-2)
 
 
-def _plan_latent(ctrl: Controller, env: Env, model: cj.Model, x0: Array, cs: CtrlState
+def _plan_latent(ctrl: Controller, env: Env, model: api.Model, x0: Array, cs: CtrlState
                  ) -> tuple[Array, Array, Array]:
     """(plans [B, T, 5], predicted next latents [B, 2d], predicted masks [B, 2, H, W])."""
     p = ctrl.planner
@@ -227,7 +227,7 @@ def _plan_oracle(ctrl: Controller, env: Env, state: EnvState, cs: CtrlState) -> 
 
 
 @functools.partial(jax.jit, static_argnums=0)
-def plan_step(ctrl: Controller, env: Env, model: cj.Model | None, state: EnvState,
+def plan_step(ctrl: Controller, env: Env, model: api.Model | None, state: EnvState,
               cs: CtrlState) -> tuple[Array, CtrlState, Array]:
     """One replanning step for B episodes.
 
@@ -242,7 +242,7 @@ def plan_step(ctrl: Controller, env: Env, model: cj.Model | None, state: EnvStat
     keys = jax.vmap(lambda k: jax.random.split(k))(cs.key)
     cs = cs._replace(key=keys[:, 0])
     if ctrl.kind == "latent":
-        x0 = cj.encode(model, envlib.observe(env, state).frames)
+        x0 = api.encode(model, envlib.observe(env, state).frames)
         err = jnp.mean(jnp.square(x0 - cs.pred_x), axis=-1)
         counted = (cs.step > 0).astype(jnp.float32)
         cs = cs._replace(pred_err=cs.pred_err + counted * err, pred_n=cs.pred_n + counted)
@@ -323,7 +323,7 @@ def _records(ctrl: Controller, env: Env, episodes: tasks.Episode, tracker: Track
 
 
 def run_episodes(env: Env, ctrl: Controller, episodes: tasks.Episode, key: PRNGKey, *,
-                 model: cj.Model | None = None, video: int = 0,
+                 model: api.Model | None = None, video: int = 0,
                  on_step: Callable[[int], None] | None = None,
                  stop_early: bool = True) -> EpisodeOutput:
     """Runs B episodes in closed loop, batched (host loop over replanning steps).
@@ -333,7 +333,7 @@ def run_episodes(env: Env, ctrl: Controller, episodes: tasks.Episode, key: PRNGK
       ctrl: the Controller.
       episodes: tasks.Episode [B].
       key: PRNG key of the planners' and baselines' noise.
-      model: the cj.Model of a latent controller (else None).
+      model: the api.Model of a latent controller (else None).
       video: keep the frames of the first `video` episodes for videos.
       on_step: called with the number of replanning steps done (progress).
       stop_early: stop when every episode is done (False: always run to the time limit, as a
@@ -347,7 +347,7 @@ def run_episodes(env: Env, ctrl: Controller, episodes: tasks.Episode, key: PRNGK
         the environment's.
     """
     if ctrl.kind == "latent":
-        if not isinstance(model, cj.Model):
+        if not isinstance(model, api.Model):
             raise ValueError("model: a latent controller needs a contactjax.Model, got "
                              f"{type(model).__name__}")
         if tuple(model.frame_shape) != env.frame_shape:

@@ -32,7 +32,23 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from contactjax.config import PLANNERS, TASKS
+from contactjax._args import positive_int, seed_int
+from contactjax._files import atomic_write_text
+from contactjax.config import (
+    PLANNERS,
+    PRESETS,
+    TASKS,
+    Config,
+    PlannerConfig,
+    TaskConfig,
+    preset,
+    to_dict,
+)
+from contactjax.control import closed_loop, report, tasks
+from contactjax.control import env as envlib
+from contactjax.control.closed_loop import GRADIENT_PLANNERS
+from contactjax.model import api
+from contactjax.model.model import ModelSpec
 
 BASELINES = {"oracle": "oracle", "none": "hold", "random": "random"}
 # --preset quick: a few short episodes with small planners, minutes on a 2-core CPU
@@ -55,9 +71,6 @@ def _choices(allowed: tuple[str, ...], what: str):
 
 def add_control_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
     """Adds the arguments of `contactjax control` to `parser` (a sub-parser); returns it."""
-    from contactjax.config import PRESETS
-    from contactjax.train.commands import positive_int, seed_int
-
     parser.add_argument("--run", action="append", default=[], type=str, metavar="RUN",
                         help="a trained model (a run directory, or a name contactjax.load "
                              "knows); repeatable")
@@ -114,8 +127,6 @@ class Setup:
 
 def _settings(args: argparse.Namespace) -> tuple[Any, Any, int, int]:
     """(PlannerConfig without kind, the task overrides, batch, gifs) of the arguments."""
-    from contactjax.config import PlannerConfig
-
     quick = args.preset == "quick"
     pl = dict(QUICK["planner"]) if quick else {}
     for field, value in (("horizon", args.horizon), ("action_repeat", args.action_repeat),
@@ -139,16 +150,11 @@ def _settings(args: argparse.Namespace) -> tuple[Any, Any, int, int]:
     return planner, task, batch, gifs
 
 
-def _load_learned(run: str, which: str, fallback: Any) -> tuple[Any, Any, str]:
-    """(Model, its Config, name) of a --run: the run directory's config.json, else the
-    preset's when it describes the model (e.g. a model loaded by name)."""
-    import contactjax as cj
-    from contactjax.config import Config
-    from contactjax.model.model import ModelSpec
-
-    model = cj.load(run, which)
-    cfg_file = Path(run) / "config.json"
-    config = Config.load(cfg_file) if cfg_file.is_file() else fallback
+def _load_learned(run: str, which: str) -> tuple[Any, Any, str]:
+    """(Model, its Config, name) of a --run (a run directory or a shipped model's name): the
+    model and the config.json beside it."""
+    model = api.load(run, which)
+    config = Config.load(api.run_directory(run) / api.CONFIG_FILE)
     if ModelSpec.from_config(config).frame_shape != tuple(model.frame_shape):
         raise ValueError(f"--run {run}: the model's frames {tuple(model.frame_shape)} do not "
                          f"match the environment's {ModelSpec.from_config(config).frame_shape}")
@@ -171,9 +177,6 @@ def _env_config(configs: list[Any], fallback: Any) -> Any:
 
 
 def _setups(args, learned: list[tuple[Any, Any, str]], task_over: dict) -> list[Setup]:
-    from contactjax.config import TaskConfig
-    from contactjax.control.closed_loop import GRADIENT_PLANNERS
-
     out = []
     for t in args.task:
         task = TaskConfig(name=t, **task_over)
@@ -195,8 +198,6 @@ def _setups(args, learned: list[tuple[Any, Any, str]], task_over: dict) -> list[
 
 
 def _setup_record(setup: Setup, ctrl: Any, env_config: Any) -> dict:
-    from contactjax.config import to_dict
-
     return {"model": setup.model, "model_kind": setup.model_kind, "planner": setup.planner,
             "task": setup.task.name, "task_config": to_dict(setup.task),
             "planner_config": to_dict(ctrl.planner) if setup.planner != "-" else None,
@@ -208,8 +209,6 @@ def _setup_record(setup: Setup, ctrl: Any, env_config: Any) -> dict:
 
 
 def _check_setup_file(d: Path, record: dict) -> None:
-    from contactjax._files import atomic_write_text
-
     f = d / "setup.json"
     if f.is_file():
         old = json.loads(f.read_text())
@@ -227,8 +226,6 @@ def _run_setup(setup: Setup, env: Any, episodes: Any, model: Any, args, planner:
     import jax
     import numpy as np
 
-    from contactjax._files import atomic_write_text
-    from contactjax.control import closed_loop, report, tasks
 
     ctrl = closed_loop.Controller(
         kind=setup.kind, task=setup.task,
@@ -266,8 +263,6 @@ def _read_json(path: Path, default: Any) -> Any:
 
 def collect(out: Path) -> list[dict]:
     """The summaries of every setup directory under out/episodes (complete or not)."""
-    from contactjax.control import report
-
     summaries = []
     for d in sorted((out / "episodes").glob("*/")):
         setup = _read_json(d / "setup.json", None)
@@ -286,15 +281,12 @@ def control_command(args: argparse.Namespace) -> int:
     """Runs `contactjax control`; returns 0 (ValueError for bad arguments: the CLI prints it)."""
     from tqdm.auto import tqdm
 
-    from contactjax.config import preset
-    from contactjax.control import env as envlib
-    from contactjax.control import report, tasks
 
     if not args.run and not args.model:
         raise ValueError("give --run RUN (a trained model) and/or --model oracle|none|random")
     planner, task_over, batch, gifs = _settings(args)
     fallback = preset(args.preset)
-    learned = [_load_learned(r, args.checkpoint, fallback) for r in args.run]
+    learned = [_load_learned(r, args.checkpoint) for r in args.run]
     names = [n for _, _, n in learned]
     if len(set(names)) != len(names):
         raise ValueError(f"--run: two runs share a name {names}; give distinct directories")

@@ -35,9 +35,15 @@ from mujoco import mjx
 
 from contactjax._types import Array
 from contactjax.config import Config
-from contactjax.render.labels import FrameState, RenderScene, image_channels, render_frame
+from contactjax.render.labels import (
+    FrameState,
+    RenderScene,
+    image_channels,
+    make_render_scene,
+    render_frame,
+)
 from contactjax.sim import rollout as ro
-from contactjax.sim.scene import N_CTRL
+from contactjax.sim.scene import N_CTRL, build_scene
 
 
 @dataclasses.dataclass(frozen=True)
@@ -133,8 +139,6 @@ def make_env(config: Config) -> Env:
     """
     if not isinstance(config, Config):
         raise TypeError(f"config: expected a contactjax.Config, got {type(config).__name__}")
-    from contactjax.render.labels import make_render_scene
-    from contactjax.sim.scene import build_scene
 
     with jax.ensure_compile_time_eval():
         scene = build_scene(config.sim)

@@ -22,14 +22,11 @@ solver failed (step budget exhausted, step-size underflow, NaN); inside jit / vm
 cannot raise, so they return `status` (0 = success, contactjax.ode.STATUS_MESSAGES) and the
 times the solver did not reach are NaN: check `status` yourself.
 
-Checkpoint layout read by `load(run_dir)` (written by contactjax.train, or by `save` here):
-
-    run_dir/config.json       the run's full contactjax.Config (Config.to_json)
-    run_dir/checkpoint.ckpt   contactjax.nn.serialize file whose tree has the key "params":
-                              {"autoencoder": {...}, "dynamics": {...}} as `init_params` makes
-                              (other keys, e.g. the optimizer state, are ignored)
-    run_dir/best.ckpt         the same, at the evaluation with the lowest held-out loss
-                              (written by contactjax.train; `load(run_dir, "best")`)
+`load(run_dir)` reads a run directory's config.json and checkpoint.ckpt (or best.ckpt), a
+contactjax.nn.serialize file whose tree holds "params" as `init_params` makes them (other
+entries, such as the optimizer state, are ignored); contactjax/train/checkpoint.py documents
+the whole run directory, and `save` here writes the two files `load` needs. `load(NAME)`
+reads a model shipped inside the package instead (contactjax/shipped/NAME/, `shipped_models()`).
 """
 
 from __future__ import annotations
@@ -47,14 +44,44 @@ from contactjax import ode
 from contactjax._files import atomic_write_text
 from contactjax._types import Array, ArrayLike, PRNGKey, PyTree
 from contactjax.config import Config
+from contactjax.model import dynamics
 from contactjax.model import model as _m
-from contactjax.model.model import ModelSpec
+from contactjax.model.model import ModelSpec, Rollout
 from contactjax.nn import serialize
+from contactjax.nn.layers import param_count
 
 CONFIG_FILE = "config.json"
 CHECKPOINT_FILE = "checkpoint.ckpt"
 BEST_FILE = "best.ckpt"
 CHECKPOINTS = {"latest": CHECKPOINT_FILE, "best": BEST_FILE}
+
+
+SHIPPED_DIR = Path(__file__).resolve().parents[1] / "shipped"
+
+
+def shipped_models() -> tuple[str, ...]:
+    """Names of the models inside the package (contactjax/shipped/NAME/config.json + its
+    checkpoint), which `load(NAME)` reads; experiments/ship_model.py adds one."""
+    if not SHIPPED_DIR.is_dir():
+        return ()
+    return tuple(sorted(d.name for d in SHIPPED_DIR.iterdir() if (d / CONFIG_FILE).is_file()))
+
+
+def run_directory(run: str | Path) -> Path:
+    """The directory of a run: `run` itself if it is a directory, else the shipped model named
+    `run` (a bare name, no path separator).
+
+    Raises:
+      FileNotFoundError: neither a directory nor a shipped model's name.
+    """
+    path = Path(run)
+    if path.is_dir():
+        return path
+    if len(path.parts) == 1 and str(run) in shipped_models():
+        return SHIPPED_DIR / str(run)
+    names = ", ".join(shipped_models()) or "none in this install"
+    raise FileNotFoundError(f"load: {run} is neither a run directory nor a shipped model "
+                            f"(shipped: {names})")
 
 
 def checkpoint_file(which: str) -> str:
@@ -99,14 +126,6 @@ class Decoded(NamedTuple):
     flow_m: Array
     mask_e: Array
     flow_e: Array
-
-
-class Rollout(NamedTuple):
-    """x: [B, N, 2d] (or [N, 2d]) latents at ts; status: int32 (0 = success); num_steps."""
-
-    x: Array
-    status: Array
-    num_steps: Array
 
 
 class Prediction(NamedTuple):
@@ -158,7 +177,8 @@ def load(run_dir: str | Path, which: str = "latest") -> Model:
     """Loads a run directory's model (layout in the module docstring).
 
     Args:
-      run_dir: the directory `contactjax train` (or `save`) wrote.
+      run_dir: the directory `contactjax train` (or `save`) wrote, or the name of a shipped
+        model (`shipped_models()`).
       which: "latest" (checkpoint.ckpt) or "best" (best.ckpt: the parameters at the
         evaluation with the lowest weighted held-out loss).
 
@@ -166,13 +186,14 @@ def load(run_dir: str | Path, which: str = "latest") -> Model:
       Model with float32 device arrays.
 
     Raises:
-      FileNotFoundError: no config.json or no such checkpoint in run_dir.
+      FileNotFoundError: run_dir is neither a directory nor a shipped model's name; no
+        config.json or no such checkpoint in it.
       ValueError: an unknown `which`; the checkpoint's parameters do not match the config's
         model (missing leaf, wrong shape or dtype), or the checkpoint is corrupt
         (contactjax.nn.CheckpointError).
     """
-    run_dir = Path(run_dir)
     name = checkpoint_file(which)
+    run_dir = run_directory(run_dir)
     for f in (CONFIG_FILE, name):
         if not (run_dir / f).is_file():
             why = (" (it is written at the first held-out evaluation)" if f == BEST_FILE
@@ -292,10 +313,13 @@ def _raise_if_failed(status: Array, num_steps: Array, where: str) -> None:
     if np.all(st == ode.SUCCESS):
         return
     code = int(st.flat[np.flatnonzero(st != ode.SUCCESS)[0]])
+    advice = ("Raise ODEConfig.steps_per_interval or set ODEConfig.fixed_fallback=True"
+              if code == ode.TOLERANCE_EXCEEDED else
+              "Raise ODEConfig.max_steps, loosen rtol/atol, or use method='rk4'")
     raise ode.ODESolveError(
         f"{where}: the latent ODE solve failed: {ode.STATUS_MESSAGES.get(code, code)} (status "
-        f"{code}, {np.asarray(num_steps).tolist()} steps). Raise ODEConfig.max_steps, loosen "
-        "rtol/atol, or use method='rk4'; inside jit read the returned status instead.")
+        f"{code}, {np.asarray(num_steps).tolist()} steps). {advice}; inside jit read the "
+        "returned status instead.")
 
 
 # ---------------------------------------------------------------------------- jitted cores
@@ -322,7 +346,7 @@ def _contact_core(params: PyTree, spec: ModelSpec, x: Array) -> Array:
 
 @functools.partial(jax.jit, static_argnums=(1, 5))
 def _rollout_core(params: PyTree, spec: ModelSpec, x0: Array, u: Array, ts: Array,
-                  hard_gate: bool | None) -> _m.RolloutResult:
+                  hard_gate: bool) -> Rollout:
     return _m.rollout(params, spec, x0, u, ts, hard_gate)
 
 
@@ -388,7 +412,7 @@ def contact_probability(model: Model, x: ArrayLike) -> Array:
 
 
 def rollout(model: Model, x0: ArrayLike, controls: ArrayLike, ts: ArrayLike, *,
-            hard_gate: bool | None = None) -> Rollout:
+            hard_gate: bool = False) -> Rollout:
     """Eq. 18: x̂(ts) from x0 under piecewise-constant controls (contactjax.ode, ODEConfig).
 
     Args:
@@ -399,10 +423,10 @@ def rollout(model: Model, x0: ArrayLike, controls: ArrayLike, ts: ArrayLike, *,
         frame interval (SimConfig.frame_dt), so to replay recorded controls use
         ts = t0 + arange(N) * frame_dt and take every DataConfig.stride-th output as the
         training window times (as `loss_terms` does).
-      hard_gate: gate the residual with 1{ĉ > 0.5} (evaluation); None: ModelConfig.hard_gate.
+      hard_gate: gate the residual with 1{ĉ > 0.5} instead of ĉ (an evaluation ablation).
 
     Returns:
-      Rollout(x [B, N, 2d] or [N, 2d], status int32, num_steps int32).
+      Rollout(x [B, N, 2d] or [N, 2d], status int32, num_steps int32, max_error float).
 
     Raises:
       ValueError: shapes that do not fit (controls of the wrong length for ts, x0 of the wrong
@@ -418,11 +442,11 @@ def rollout(model: Model, x0: ArrayLike, controls: ArrayLike, ts: ArrayLike, *,
     r = _rollout_core(model.params, model.spec, x0, u, ts, hard_gate)
     _raise_if_failed(r.status, r.num_steps, "rollout")
     x = r.x if batched else r.x[0]
-    return Rollout(x=x, status=r.status, num_steps=r.num_steps)
+    return r._replace(x=x)
 
 
 def predict(model: Model, frames: ArrayLike, controls: ArrayLike, ts: ArrayLike, *,
-            hard_gate: bool | None = None) -> Prediction:
+            hard_gate: bool = False) -> Prediction:
     """encode -> rollout -> decode and ĉ at every save time.
 
     Args:
@@ -450,8 +474,6 @@ def predict(model: Model, frames: ArrayLike, controls: ArrayLike, ts: ArrayLike,
 
 def param_counts(model_or_config: Model | Config) -> dict[str, int]:
     """Parameter counts: autoencoder, classifier, residual and black-box vector fields, total."""
-    from contactjax.model import dynamics
-
     if isinstance(model_or_config, Model):
         spec = model_or_config.spec
         params = model_or_config.params
@@ -461,14 +483,13 @@ def param_counts(model_or_config: Model | Config) -> dict[str, int]:
     else:
         raise TypeError(f"model_or_config must be a Model or a Config, got "
                         f"{type(model_or_config).__name__}")
-    size = lambda t: int(sum(np.prod(np.shape(a)) for a in jax.tree_util.tree_leaves(t)))
     out = dynamics.param_counts(spec.model)
-    out["autoencoder"] = size(params["autoencoder"])
-    out["total"] = size(params)
+    out["autoencoder"] = param_count(params["autoencoder"])
+    out["total"] = param_count(params)
     return out
 
 
 __all__ = ["BEST_FILE", "CHECKPOINTS", "CHECKPOINT_FILE", "CONFIG_FILE", "Decoded", "Model",
-           "Prediction", "Rollout", "checkpoint_file", "contact_probability", "decode",
-           "encode", "init_model", "load", "param_counts", "predict", "rollout", "save",
-           "split_state"]
+           "Prediction", "Rollout", "SHIPPED_DIR", "checkpoint_file", "contact_probability",
+           "decode", "encode", "init_model", "load", "param_counts", "predict", "rollout",
+           "run_directory", "save", "shipped_models", "split_state"]

@@ -79,7 +79,7 @@ def test_control_resumes_and_refuses_other_settings(controlled, run_dir, capsys)
     (["control", "--model", "none", "--task", "stack"], "unknown task(s) ['stack']"),
     (["control", "--model", "none", "--planner", "lqr"], "unknown planner(s) ['lqr']"),
     (["control", "--model", "god"], "invalid choice: 'god'"),
-    (["control", "--run", "/nonexistent/run"], "does not exist"),
+    (["control", "--run", "/nonexistent/run"], "neither a run directory nor a shipped model"),
     (["control", "--model", "none", "--episodes", "0"], "expected a positive integer"),
     (["control", "--model", "oracle", "--planner", "grad"], "sampling planners only"),
 ])
