@@ -1,7 +1,8 @@
 """contactjax.nn: layers as (init, apply) pairs, the Adam/AdamW optimizer, checkpoint files.
 
 `layers`: Dense, Conv2D, ConvTranspose2D, Upsample2D, GroupNorm, LayerNorm, activations,
-Flatten, Reshape, `serial`, the `MLP` / `CNN` builders, initializers and `param_count`.
+Flatten, Reshape, CoordChannels, SpatialSoftmax, SpatialBroadcast, `serial`, the `MLP` / `CNN`
+builders, initializers and `param_count`.
 `optim`: `adamw` / `adam` (init, update) over pytrees, schedules, clipping, decay masks.
 `serialize`: atomic, checksummed `save` / `load` of pytrees with JSON metadata.
 """
@@ -13,12 +14,15 @@ from contactjax.nn.layers import (
     Activation,
     Conv2D,
     ConvTranspose2D,
+    CoordChannels,
     Dense,
     Flatten,
     GroupNorm,
     Layer,
     LayerNorm,
     Reshape,
+    SpatialBroadcast,
+    SpatialSoftmax,
     Upsample2D,
     param_count,
     serial,
@@ -39,8 +43,8 @@ from contactjax.nn.serialize import CheckpointError, load, load_metadata, save
 
 __all__ = [
     "CNN", "MLP", "Activation", "AdamHParams", "AdamState", "CheckpointError", "Conv2D",
-    "ConvTranspose2D", "Dense", "Flatten", "GroupNorm", "Layer", "LayerNorm", "Optimizer",
-    "Reshape", "UpdateInfo", "Upsample2D", "adam", "adamw", "constant", "default_decay_mask",
-    "exponential", "layers", "load", "load_metadata", "optim", "param_count", "save",
-    "serial", "serialize", "warmup_cosine",
+    "ConvTranspose2D", "CoordChannels", "Dense", "Flatten", "GroupNorm", "Layer", "LayerNorm",
+    "Optimizer", "Reshape", "SpatialBroadcast", "SpatialSoftmax", "UpdateInfo", "Upsample2D",
+    "adam", "adamw", "constant", "default_decay_mask", "exponential", "layers", "load",
+    "load_metadata", "optim", "param_count", "save", "serial", "serialize", "warmup_cosine",
 ]

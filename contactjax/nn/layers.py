@@ -609,6 +609,108 @@ def Reshape(shape: Sequence[int]) -> Layer:
     return Layer(init, apply, "reshape")
 
 
+# ---------------------------------------------------------------------------- positions
+# Layers that hand a network pixel coordinates, or take them out of its feature maps. Both use
+# one grid: pixel centres at -1 + 2 j / (n - 1) along an axis of n pixels (the first and last
+# centres at -1 and 1; 0 for an axis of one pixel), x across the width, y down the height.
+
+
+def coordinate_grid(height: int, width: int, dtype: Any = jnp.float32) -> Array:
+    """Pixel-centre coordinates in [-1, 1]: `[height, width, 2]`, (x, y) per pixel.
+
+    Raises:
+        ValueError: on a non-positive size.
+    """
+    _positive_int("coordinate_grid", "height", height)
+    _positive_int("coordinate_grid", "width", width)
+
+    def axis(n: int) -> Array:
+        return jnp.linspace(-1.0, 1.0, n, dtype=dtype) if n > 1 else jnp.zeros((1,), dtype)
+
+    ys, xs = jnp.meshgrid(axis(height), axis(width), indexing="ij")
+    return jnp.stack([xs, ys], axis=-1)
+
+
+def CoordChannels() -> Layer:
+    """Appends the `coordinate_grid` (x, then y) as two channels: CoordConv's input (Liu et
+    al. 2018, "An intriguing failing of convolutional neural networks and the CoordConv
+    solution"), so that a convolution can tell where it is.
+
+    Shapes: `x: [B, H, W, C] -> y: [B, H, W, C + 2]`. No params.
+    """
+
+    def init(key: PRNGKey, in_shape: Shape) -> tuple[Shape, PyTree]:
+        b, h, w, c = _check_shape("CoordChannels", in_shape, ndim=4)
+        return (b, h, w, c + 2), {}
+
+    def apply(params: PyTree, x: Array) -> Array:
+        b, h, w, _ = x.shape
+        grid = jnp.broadcast_to(coordinate_grid(h, w, x.dtype), (b, h, w, 2))
+        return jnp.concatenate([x, grid], axis=-1)
+
+    return Layer(init, apply, "coords")
+
+
+def SpatialSoftmax(temperature: float = 1.0, *, learn_temperature: bool = True) -> Layer:
+    """Expected image position of each feature map (Finn et al. 2016, "Deep spatial
+    autoencoders for visuomotor learning"): per channel c, a softmax over the pixels
+    `p_c(i, j) = exp(a_cij / alpha) / sum_ij exp(a_cij / alpha)` and the keypoint
+    `(sum_ij p_c(i, j) x_j, sum_ij p_c(i, j) y_i)` on the `coordinate_grid`, so each keypoint
+    lies in [-1, 1]^2 and moves continuously with the feature.
+
+    Params: `{"log_temperature": []}` (alpha = exp(log_temperature), learnt, starting at
+    `temperature`), or `{}` with `learn_temperature=False` (alpha fixed at `temperature`).
+    Shapes: `x: [B, H, W, C] -> y: [B, C, 2]` ((x, y) per channel); computed in at least
+    float32.
+
+    Raises:
+        ValueError: if `temperature` is not a finite number > 0.
+    """
+    if not (isinstance(temperature, int | float) and math.isfinite(temperature)
+            and temperature > 0):
+        raise ValueError(f"SpatialSoftmax: temperature must be a finite number > 0, "
+                         f"got {temperature!r}")
+
+    def init(key: PRNGKey, in_shape: Shape) -> tuple[Shape, PyTree]:
+        b, _, _, c = _check_shape("SpatialSoftmax", in_shape, ndim=4)
+        params = ({"log_temperature": jnp.asarray(math.log(temperature), jnp.float32)}
+                  if learn_temperature else {})
+        return (b, c, 2), params
+
+    def apply(params: PyTree, x: Array) -> Array:
+        b, h, w, c = x.shape
+        dt = jnp.promote_types(x.dtype, jnp.float32)
+        log_t = params["log_temperature"] if learn_temperature else math.log(temperature)
+        logits = x.astype(dt).reshape(b, h * w, c) * jnp.exp(-jnp.asarray(log_t, dt))
+        p = jax.nn.softmax(logits, axis=1)  # [B, HW, C], max-shifted: no overflow
+        grid = coordinate_grid(h, w, dt).reshape(h * w, 2)
+        return jnp.einsum("bnc,nk->bck", p, grid)
+
+    return Layer(init, apply, "ssm")
+
+
+def SpatialBroadcast(height: int, width: int) -> Layer:
+    """Tiles a vector over an image grid, the input of a spatial broadcast decoder (Watters et
+    al. 2019, "Spatial broadcast decoder"): `y[b, i, j] = x[b]`.
+
+    Shapes: `x: [B, D] -> y: [B, height, width, D]`. No params.
+
+    Raises:
+        ValueError: on a non-positive size.
+    """
+    _positive_int("SpatialBroadcast", "height", height)
+    _positive_int("SpatialBroadcast", "width", width)
+
+    def init(key: PRNGKey, in_shape: Shape) -> tuple[Shape, PyTree]:
+        b, d = _check_shape("SpatialBroadcast", in_shape, ndim=2)
+        return (b, height, width, d), {}
+
+    def apply(params: PyTree, x: Array) -> Array:
+        return jnp.broadcast_to(x[:, None, None, :], (x.shape[0], height, width, x.shape[1]))
+
+    return Layer(init, apply, "broadcast")
+
+
 # ---------------------------------------------------------------------------- composition
 
 
