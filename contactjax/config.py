@@ -533,9 +533,27 @@ class ModelConfig:
     # Windows start at uniformly random frames, so a fixed subset of window times still covers
     # every frame; it cuts the decoder's cost (2 decodes per time) by ~recon_every.
     recon_every: int = 1
+    # Representation (contactjax/model/autoencoder.py; the defaults are the proposal's model).
+    # encoder: "conv", "coordconv" (coordinate channels on the input, Liu et al. 2018) or
+    # "keypoints" (spatial-softmax keypoints, Finn et al. 2016: n_keypoints maps after a
+    # CoordConv CNN whose first keypoint_downsample convs have stride 2, the rest stride 1).
+    encoder: Literal["conv", "coordconv", "keypoints"] = "conv"
+    n_keypoints: int = 16
+    keypoint_downsample: int = 1
+    # decoder: "upsample" or "broadcast" (spatial broadcast, Watters et al. 2019: the latent
+    # tiled over the low-resolution grid with coordinate channels, broadcast_convs 3x3 convs).
+    decoder: Literal["upsample", "broadcast"] = "upsample"
+    broadcast_convs: int = 2
+    # latent_norm: "none" or "layer" (x_m and x_e each standardised over their components).
+    latent_norm: Literal["none", "layer"] = "none"
 
     def __post_init__(self):
         o = "ModelConfig"
+        _check_choice(o, "encoder", self.encoder, {"conv", "coordconv", "keypoints"})
+        _check_choice(o, "decoder", self.decoder, {"upsample", "broadcast"})
+        _check_choice(o, "latent_norm", self.latent_norm, {"none", "layer"})
+        _check_int(o, "n_keypoints", self.n_keypoints, 1, 4096)
+        _check_int(o, "broadcast_convs", self.broadcast_convs, 1, 64)
         _check_choice(o, "kind", self.kind, {"residual", "blackbox"})
         _check_int(o, "control_dim", self.control_dim, 1, 1 << 16)
         _check_range(o, "depth_center", self.depth_center, -1e3, 1e3)
@@ -554,6 +572,11 @@ class ModelConfig:
         _check_int(o, "classifier_width", self.classifier_width, 1, 1 << 16)
         _check_int(o, "blackbox_width", self.blackbox_width, 0, 1 << 16)
         _check_int(o, "recon_every", self.recon_every, 1, 1 << 16)
+        _check_int(o, "keypoint_downsample", self.keypoint_downsample, 0,
+                   len(self.enc_channels))
+        if self.latent_norm == "layer" and self.latent_dim < 2:
+            _fail(o, "latent_dim", self.latent_dim, ">= 2 with latent_norm='layer' (one "
+                  "standardised component is always 0)")
 
 
 @dataclass(frozen=True)

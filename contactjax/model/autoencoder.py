@@ -28,7 +28,27 @@ Why convolve-then-upsample (a resize-convolution decoder, cf. Odena, Dumoulin & 
 "Deconvolution and checkerboard artifacts"): the decoder runs on 2 (H+1) images per window, so
 it dominates a training step; convolving at the lower resolution before each upsampling costs
 ~3.6x fewer multiply-adds than upsample-then-convolve with the default channels, and it was the
-fastest of the three forms on XLA's CPU backend (benchmarks/RESULTS.md, "decoder forms")."""
+fastest of the three forms on XLA's CPU backend (benchmarks/RESULTS.md, "decoder forms").
+
+Representation options (ModelConfig; the defaults above are the proposal's model, and a
+checkpoint made before these options existed loads and computes the same):
+  encoder="coordconv": two coordinate channels (x, y in [-1, 1], `nn.layers.coordinate_grid`)
+    appended to the normalised input (Liu et al. 2018, CoordConv), then the same CNN.
+  encoder="keypoints": a spatial-softmax keypoint encoder (Finn et al. 2016, "Deep spatial
+    autoencoders"): coordinate channels, the CNN with stride 2 only in its first
+    keypoint_downsample convolutions (a finer feature map), a 1x1 convolution to n_keypoints
+    maps, a spatial softmax with a learnt temperature, the expected (x, y) of each map, and a
+    Dense from those 2 n_keypoints numbers to 2 * latent_dim. A position in the image is then a
+    smooth function of the latents' inputs instead of something the flatten + Dense must learn.
+  decoder="broadcast": a spatial broadcast decoder (Watters et al. 2019): the latent tiled over
+    the low-resolution grid (ceil(Hh / 2^n), ceil(Wh / 2^n)) with two coordinate channels,
+    broadcast_convs 3x3 convolutions to dec_channels[0] (SiLU), then the same conv-then-upsample
+    stack and head. It replaces the Dense to the first feature map, whose weights had to store
+    a separate map for every position.
+  latent_norm="layer": each of x_m and x_e standardised over its latent_dim components (zero
+    mean, unit mean square, no learnt scale) at the encoder's output, so L^d cannot be lowered
+    by shrinking the latents (the collapse of experiments/RESULTS.md, "Rollout-target
+    ablation"); it removes two degrees of freedom per half."""
 
 from __future__ import annotations
 
@@ -42,6 +62,7 @@ from contactjax.config import ModelConfig
 from contactjax.nn import layers as nnl
 
 _ACT = "silu"
+_LATENT_EPS = 1e-5  # latent_norm="layer": keeps a constant half's gradient finite
 
 
 def channel_count(channels: tuple[str, ...]) -> int:
@@ -71,11 +92,23 @@ def input_normalizer(cfg: ModelConfig, channels: tuple[str, ...]) -> tuple[tuple
 
 
 def _encoder(cfg: ModelConfig) -> nnl.Layer:
-    return nnl.serial(
-        ("conv", nnl.CNN(cfg.enc_channels, 3, 2, activation=_ACT)),
-        ("flatten", nnl.Flatten()),
-        ("out", nnl.Dense(2 * cfg.latent_dim)),
-    )
+    out = ("out", nnl.Dense(2 * cfg.latent_dim))
+    if cfg.encoder == "keypoints":
+        n = len(cfg.enc_channels)
+        strides = (2,) * cfg.keypoint_downsample + (1,) * (n - cfg.keypoint_downsample)
+        return nnl.serial(
+            ("coords", nnl.CoordChannels()),
+            ("conv", nnl.CNN(cfg.enc_channels, 3, strides, activation=_ACT)),
+            ("maps", nnl.Conv2D(cfg.n_keypoints, 1)),
+            ("keypoints", nnl.SpatialSoftmax()),
+            ("flatten", nnl.Flatten()),
+            out,
+        )
+    layers = [("conv", nnl.CNN(cfg.enc_channels, 3, 2, activation=_ACT)),
+              ("flatten", nnl.Flatten()), out]
+    if cfg.encoder == "coordconv":
+        layers.insert(0, ("coords", nnl.CoordChannels()))
+    return nnl.serial(*layers)
 
 
 def _feature_hw(cfg: ModelConfig, hw: tuple[int, int]) -> tuple[int, int]:
@@ -86,10 +119,16 @@ def _feature_hw(cfg: ModelConfig, hw: tuple[int, int]) -> tuple[int, int]:
 def _decoder(cfg: ModelConfig, hw: tuple[int, int]) -> nnl.Layer:
     h0, w0 = _feature_hw(cfg, hw)
     c0 = cfg.dec_channels[0]
+    if cfg.decoder == "broadcast":
+        grid = nnl.serial(*[(name, layer) for i in range(cfg.broadcast_convs) for name, layer in (
+            (f"conv{i}", nnl.Conv2D(c0, 3)), (f"{_ACT}{i}", nnl.Activation(_ACT)))])
+        stem = [("tile", nnl.SpatialBroadcast(h0, w0)), ("coords", nnl.CoordChannels()),
+                ("grid", grid)]
+    else:
+        stem = [("dense", nnl.Dense(h0 * w0 * c0)), ("reshape", nnl.Reshape((h0, w0, c0))),
+                ("act", nnl.Activation(_ACT))]
     return nnl.serial(
-        ("dense", nnl.Dense(h0 * w0 * c0)),
-        ("reshape", nnl.Reshape((h0, w0, c0))),
-        ("act", nnl.Activation(_ACT)),
+        *stem,
         ("up", nnl.serial(*[
             (name, layer) for i, c in enumerate(cfg.dec_channels) for name, layer in (
                 (f"conv{i}", nnl.Conv2D(c, 3)), (f"{_ACT}{i}", nnl.Activation(_ACT)),
@@ -98,13 +137,24 @@ def _decoder(cfg: ModelConfig, hw: tuple[int, int]) -> nnl.Layer:
     )
 
 
+def _normalize_latents(cfg: ModelConfig, x: Array) -> Array:
+    """x [B, 2d] with each half standardised over its d components (latent_norm="layer")."""
+    if cfg.latent_norm == "none":
+        return x
+    z = x.reshape(x.shape[0], 2, cfg.latent_dim)
+    z = z - jnp.mean(z, axis=-1, keepdims=True)
+    z = z * jax.lax.rsqrt(jnp.mean(jnp.square(z), axis=-1, keepdims=True) + _LATENT_EPS)
+    return z.reshape(x.shape)
+
+
 def init_autoencoder(key: PRNGKey, cfg: ModelConfig, frame_shape: tuple[int, int, int, int]
                      ) -> PyTree:
     """Encoder and decoder parameters.
 
     Args:
       key: PRNG key.
-      cfg: model config (latent_dim, enc_channels, dec_channels).
+      cfg: model config (latent_dim, enc_channels, dec_channels and the representation
+        options encoder, decoder, n_keypoints, keypoint_downsample, broadcast_convs).
       frame_shape: (K, Hh, Wh, C) of one encoder input.
 
     Returns:
@@ -137,7 +187,7 @@ def encode(params: PyTree, cfg: ModelConfig, channels: tuple[str, ...], frames: 
     x = (frames.astype(jnp.float32) - jnp.asarray(offset)) / jnp.asarray(scale)
     b, k, h, w, c = x.shape
     x = jnp.moveaxis(x, 1, 3).reshape(b, h, w, k * c)
-    return _encoder(cfg).apply(params["encoder"], x)
+    return _normalize_latents(cfg, _encoder(cfg).apply(params["encoder"], x))
 
 
 def decode(params: PyTree, cfg: ModelConfig, hw: tuple[int, int], z: Array
