@@ -539,7 +539,7 @@ class ModelConfig:
     # CoordConv CNN whose first keypoint_downsample convs have stride 2, the rest stride 1).
     encoder: Literal["conv", "coordconv", "keypoints"] = "conv"
     n_keypoints: int = 16
-    keypoint_downsample: int = 1
+    keypoint_downsample: int = 2
     # decoder: "upsample" or "broadcast" (spatial broadcast, Watters et al. 2019: the latent
     # tiled over the low-resolution grid with coordinate channels, broadcast_convs 3x3 convs).
     decoder: Literal["upsample", "broadcast"] = "upsample"
