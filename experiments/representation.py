@@ -268,7 +268,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="PATH=VALUE")
     p.add_argument("--no-progress", action="store_true")
     args = p.parse_args(argv)
-    args.seeds = args.seeds or (3 if args.size == "gpu" else 2)
+    if args.seeds is None:
+        args.seeds = 3 if args.size == "gpu" else 2
     names = [v.strip() for v in args.variants.split(",") if v.strip()]
     unknown = [v for v in names if v not in VARIANTS]
     if unknown or not names:
