@@ -572,8 +572,9 @@ class ModelConfig:
         _check_int(o, "classifier_width", self.classifier_width, 1, 1 << 16)
         _check_int(o, "blackbox_width", self.blackbox_width, 0, 1 << 16)
         _check_int(o, "recon_every", self.recon_every, 1, 1 << 16)
+        # only the keypoint encoder reads it; its default must not refuse a shallow conv encoder
         _check_int(o, "keypoint_downsample", self.keypoint_downsample, 0,
-                   len(self.enc_channels))
+                   len(self.enc_channels) if self.encoder == "keypoints" else 1 << 8)
         if self.latent_norm == "layer" and self.latent_dim < 2:
             _fail(o, "latent_dim", self.latent_dim, ">= 2 with latent_norm='layer' (one "
                   "standardised component is always 0)")

@@ -278,7 +278,8 @@ def test_config_round_trip_and_override():
     (dict(n_keypoints=0), r"ModelConfig.n_keypoints=0 is invalid; expected .*\[1, 4096\]"),
     (dict(n_keypoints=2.0), r"ModelConfig.n_keypoints=2.0 is invalid; expected an integer"),
     (dict(broadcast_convs=0), r"ModelConfig.broadcast_convs=0 is invalid"),
-    (dict(keypoint_downsample=4), r"ModelConfig.keypoint_downsample=4 is invalid; expected "
+    (dict(encoder="keypoints", keypoint_downsample=4),
+     r"ModelConfig.keypoint_downsample=4 is invalid; expected "
                                   r".*\[0, 3\]"),
     (dict(keypoint_downsample=-1), r"ModelConfig.keypoint_downsample=-1 is invalid"),
     (dict(latent_norm="layer", latent_dim=1), r"ModelConfig.latent_dim=1 is invalid; expected "
@@ -287,3 +288,9 @@ def test_config_round_trip_and_override():
 def test_config_errors(kw, match):
     with pytest.raises(ValueError, match=match):
         ModelConfig(**kw)
+
+
+def test_keypoint_downsample_is_checked_against_the_keypoint_encoder_only():
+    ModelConfig(enc_channels=(4,))  # the conv encoder does not read keypoint_downsample=2
+    with pytest.raises(ValueError, match=r"keypoint_downsample=2 is invalid; expected .*\[0, 1\]"):
+        ModelConfig(enc_channels=(4,), encoder="keypoints")
