@@ -9,12 +9,16 @@ black-box baseline on it, evaluate both briefly on held-out windows, write one r
       results.json            the evaluation (contactjax.eval's schema)
       summary.json            the job's numbers: per model its final losses, timings, the
                               evaluation's main curves
+      shipped/                the models shipped in the package (`cj.shipped_models()`),
+                              evaluated on the same held-out trajectories rendered at their
+                              own image size: report.md, results.json, plots, videos
 
 The brief evaluation is `contactjax.eval` with a small configuration (`BRIEF_EVAL`: no
 baselines, no probe, no hard gate, no OOD split, one seed so no intervals) on the training
 run's own held-out pool: the windows spread evenly over it (`data.windows.spread_windows`), each
 model encoding the K frames of t_0 and rolling its latent ODE out under the recorded controls
-without another image. `contactjax evaluate` gives the full evaluation.
+without another image. `contactjax evaluate` gives the full evaluation. The report says what a
+run of this size can and cannot show (`scale_note`).
 
 Interruption: a SIGINT/SIGTERM while training checkpoints the current model and stops the job;
 running the same command again regenerates the same data (same key) and resumes. A finished run
@@ -36,10 +40,12 @@ import jax
 import numpy as np
 
 from contactjax.config import Config, EvalConfig
+from contactjax.data import device as data_device
 from contactjax.data.windows import start_range
 from contactjax.eval import report
 from contactjax.eval.evaluate import HELD_OUT, LoadedRun, evaluate_run, pool_windows
 from contactjax.eval.results import RunEvaluation, Variant
+from contactjax.model import api
 from contactjax.model.losses import TERM_NAMES
 from contactjax.model.model import ModelSpec
 from contactjax.train import trainer
@@ -52,6 +58,9 @@ MAX_EVAL_BATCHES = 32  # held-out batches (of DataConfig.batch_size windows) eva
 # Windows per evaluation call: each window encodes and decodes all H+1 of its times, so the
 # paper preset's 256 at once nearly filled an 80 GB card (benchmarks/RESULTS.md).
 EVAL_WINDOWS_PER_CALL = 32
+# Below these a run checks the pipeline, not the proposal's claims (the paper preset: 16000
+# steps on 4096 trajectories; experiments/RESULTS.md).
+SMALL_STEPS, SMALL_TRAJ = 4000, 1024
 BRIEF_EVAL = EvalConfig(baselines=(), probe=False, hard_gate=False, ood=None, video=True,
                         batch_size=EVAL_WINDOWS_PER_CALL)
 
@@ -164,6 +173,69 @@ def training_sections(summary: dict[str, Any]) -> list[str]:
     return [data, "\n".join(wall), "\n".join(losses)]
 
 
+def scale_note(config: Config, evals: dict[str, RunEvaluation]) -> str | None:
+    """What a run too small for the proposal's claims shows, from its own numbers; None for a
+    run of the paper preset's size."""
+    d, t = config.data, config.train
+    if t.steps >= SMALL_STEPS and d.n_traj >= SMALL_TRAJ:
+        return None
+    res, bb = (curves(evals[k]) for k in MODEL_KINDS)
+    ratio = bb["relative_rollout_error"][-1] / res["relative_rollout_error"][-1]
+    iou_m, iou_e = res["iou_m"][0], res["iou_e"][0]
+    return "\n".join([
+        "## What this run can and cannot show", "",
+        f"Each model trained {t.steps} steps on {d.n_traj} trajectories of "
+        f"{config.render.height}x{config.render.width} frames. That checks the whole pipeline "
+        "(simulation, rendering, both models, the latent ODE and its adjoint, the evaluation) "
+        "and shows the autoencoder beginning to draw the scene: the residual model's decoded "
+        f"masks at t_0 overlap the truth at IoU {iou_m:.2f} (pusher) and {iou_e:.2f} (object).",
+        "",
+        "It cannot show the proposal's comparison: the black box's relative rollout error at "
+        f"{res['horizon_s'][-1]:.2f} s is {ratio:.3f}x the residual model's, from one seed and "
+        "one data set, with no interval, and dynamics this briefly trained mostly hold the "
+        "latent still. The paper preset (`contactjax run --preset paper`, about 40 minutes "
+        "on one GPU) is the scale of the results in experiments/RESULTS.md; the models "
+        "shipped with the package, when there are any, are evaluated on this run's held-out "
+        "trajectories in `shipped/report.md`."])
+
+
+def evaluate_shipped(config: Config, out: Path, *, names: tuple[str, ...] | None = None,
+                     make_pool=None) -> list[RunEvaluation]:
+    """The shipped models on this job's held-out trajectories, each rendered at the model's
+    own image size and K; writes out/shipped/ (a report like the job's). Models of another
+    scene (SimConfig) are skipped.
+
+    Args:
+      config: the job's Config (its DataConfig picks the held-out trajectories).
+      out: the job's output directory.
+      names: shipped model names (default: `api.shipped_models()`).
+      make_pool: `(config) -> held-out Pool` (default: simulated and rendered from the job's
+        data key, as the job's own held-out pool).
+    """
+    names = api.shipped_models() if names is None else names
+    if make_pool is None:
+        def make_pool(cfg: Config) -> Any:
+            key = data_device.split_keys(jax.random.key(cfg.data.seed))[1]
+            return data_device.make_pool(key, cfg, cfg.data.eval_traj, report=False)
+    evals = []
+    for name in names:
+        model = api.load(name)
+        shipped = Config.load(api.run_directory(name) / api.CONFIG_FILE)
+        if shipped.sim != config.sim:
+            continue
+        cfg = config.replace(render=shipped.render, model=shipped.model, ode=shipped.ode,
+                             data=dataclasses.replace(config.data, K=shipped.data.K))
+        run = LoadedRun(name=name, path=api.run_directory(name), config=cfg, spec=model.spec,
+                        params=model.params, step=shipped.train.steps)
+        pool = make_pool(cfg)
+        ws = pool_windows(pool, cfg.data, held_out_windows(cfg, pool))
+        evals.append(evaluate_run(run, brief_eval_config(cfg), {HELD_OUT: ws}))
+    if evals:
+        report.write_report(out / "shipped", evals, title="The shipped models on this job's "
+                            "held-out trajectories (rendered at each model's image size)")
+    return evals
+
+
 # ---------------------------------------------------------------------------- the job
 
 
@@ -197,7 +269,8 @@ def run(config: Config, out: str | Path, *, progress: bool = True,
       progress: tqdm bars.
       stop: a StopFlag (SIGINT/SIGTERM are routed to it while training).
       name: the report's title (default: out's name).
-      pools: (train_pool, eval_pool) to use instead of simulating them (`trainer.make_pools`).
+      pools: (train_pool, eval_pool) to use instead of simulating them (`trainer.make_pools`);
+        the shipped models are evaluated only on pools the job simulated itself.
 
     Returns:
       the summary dict ({"status": "finished" | "interrupted", "message", "report", ...}).
@@ -210,7 +283,8 @@ def run(config: Config, out: str | Path, *, progress: bool = True,
     stop = stop if stop is not None else StopFlag()
     timings: dict[str, float] = {}
     t0 = time.perf_counter()
-    pools = trainer.make_pools(config) if pools is None else pools
+    own_pools = pools is None
+    pools = trainer.make_pools(config) if own_pools else pools
     jax.block_until_ready(pools)
     timings["generate (simulate + render on device)"] = time.perf_counter() - t0
     trained = {}
@@ -234,8 +308,13 @@ def run(config: Config, out: str | Path, *, progress: bool = True,
                "jax": jax.__version__, "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
                "config": json.loads(config.to_json()), "timings_s": timings,
                "models": {k: _model_summary(records[k], evals[k]) for k in MODEL_KINDS}}
+    # the shipped models see the same held-out trajectories only when the job simulated its own
+    shipped = evaluate_shipped(config, out) if own_pools else []
+    summary["shipped"] = [ev.run for ev in shipped]
+    note = scale_note(config, evals)
     meta = {"device": f"{summary['device']} · jax {summary['jax']}", "date": summary["date"]}
-    report.write_report(out, list(evals.values()), meta=meta, sections=training_sections(summary),
+    sections = training_sections(summary) + ([note] if note else [])
+    report.write_report(out, list(evals.values()), meta=meta, sections=sections,
                         title=f"contactjax main job: `{summary['name']}`",
                         extra={"job": {k: summary[k] for k in ("name", "timings_s")}})
     (out / "summary.json").write_text(json.dumps(summary, indent=2, default=str))
@@ -270,5 +349,5 @@ def run_command(args: argparse.Namespace, config: Config, name: str) -> int:
 
 
 __all__ = ["BRIEF_EVAL", "MODEL_KINDS", "add_run_arguments", "brief_eval_config", "curves",
-           "evaluate_model", "held_out_windows", "plot_losses", "run", "run_command",
-           "training_sections"]
+           "evaluate_model", "evaluate_shipped", "held_out_windows", "plot_losses", "run",
+           "run_command", "scale_note", "training_sections"]

@@ -20,6 +20,7 @@ from contactjax import main_job  # noqa: E402
 from contactjax.data.windows import gather_windows, spread_windows  # noqa: E402
 from contactjax.eval import evaluate as ev  # noqa: E402
 from contactjax.eval.metrics import latent_scale, pooled_spread  # noqa: E402
+from contactjax.model import api  # noqa: E402
 from contactjax.train import checkpoint as ckpt  # noqa: E402
 from contactjax.train.signals import StopFlag  # noqa: E402
 
@@ -90,6 +91,40 @@ def test_the_job_writes_its_report(uninterrupted):
     text = (out / "report.md").read_text()
     assert all(kind in text for kind in main_job.MODEL_KINDS)
     assert "## Final losses" in text and "## Held out" in text
+
+
+def test_a_small_runs_report_says_what_it_can_and_cannot_show(uninterrupted):
+    out, _ = uninterrupted
+    text = (out / "report.md").read_text()
+    models = json.loads((out / "summary.json").read_text())["models"]
+    res, bb = (models[k]["evaluation"]["relative_rollout_error"][-1] for k in ("residual",
+                                                                             "blackbox"))
+    assert "## What this run can and cannot show" in text
+    assert f"is {bb / res:.3f}x the residual model's" in text
+    assert main_job.scale_note(cj.preset("paper"), {}) is None  # the paper preset's size
+
+
+def test_shipped_models_are_evaluated_at_their_own_image_size(setup, tmp_path, monkeypatch):
+    cfg, _ = setup
+    big = cfg.replace(render=dataclasses.replace(cfg.render, width=24, height=24))
+    model = cj.init_model(jax.random.key(5), big)
+    monkeypatch.setattr(api, "SHIPPED_DIR", tmp_path / "shipped")
+    cj.save(model, tmp_path / "shipped" / "tiny-24", big)
+    other = big.replace(sim=dataclasses.replace(big.sim, yaw_torque=0.5))  # another scene
+    cj.save(cj.init_model(jax.random.key(6), other), tmp_path / "shipped" / "other", other)
+    made = []
+
+    def make_pool(c):
+        made.append((c.render.height, c.data.K))
+        return jax.device_put(tiny_pools(c)[1])
+
+    evals = main_job.evaluate_shipped(cfg, tmp_path / "job", make_pool=make_pool)
+    assert [e.run for e in evals] == ["tiny-24"] and made == [(24, cfg.data.K)]
+    assert (tmp_path / "job" / "shipped" / "report.md").is_file()
+    pool = make_pool(big)
+    direct = main_job.curves(main_job.evaluate_model(model.params, big, pool, tmp_path, 0))
+    for k in ("rollout_error", "iou_m", "iou_e"):
+        np.testing.assert_allclose(main_job.curves(evals[0])[k], direct[k], rtol=1e-6, err_msg=k)
 
 
 def test_an_interrupted_job_resumes_to_the_same_models(setup, uninterrupted, tmp_path):
