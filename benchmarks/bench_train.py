@@ -30,11 +30,17 @@ compiled HLO is written beside the trace).
         [--fuse auto|yes|no] [--recon-every E] [--profile DIR]
 
 small = the quick preset (CPU); full = the paper preset (one GPU).
+
+Each row also shows the previous measurement of the same model, shapes and device: prev_step_ms
+and speedup (prev_step_ms / step_ms) from the newest benchmarks/results/*/train*.json whose
+device and (model, runs, batch, K, H, hw, recon_every) match (`previous_rows`); `--previous
+FILE` names the file instead, `--previous none` skips it.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import json
 import statistics
 import sys
 import time
@@ -54,6 +60,38 @@ COLUMNS = ["model", "runs", "sweep", "batch", "K", "H", "hw", "recon_every", "st
 DEFAULTS = {"small": dict(preset="quick", steps_per_call=5, repeats=3, sweep_runs=2),
             "full": dict(preset="paper", steps_per_call=20, repeats=3, sweep_runs=0)}
 PROFILE_CALLS = 3  # traced calls per row with --profile
+RESULTS_DIR = Path(__file__).resolve().parent / "results"
+MATCH = ("model", "runs", "batch", "K", "H", "hw", "recon_every")  # a row's identity
+
+
+def previous_rows(rows: list[dict[str, Any]], device: str,
+                  files: list[Path] | None = None) -> list[dict[str, Any] | None]:
+    """For each row, the newest earlier row of the same MATCH fields on the same device.
+
+    Args:
+      rows: this run's rows; device: this run's device kind (e.g. "NVIDIA H100 80GB HBM3").
+      files: bench_train JSON reports (default: benchmarks/results/*/train*.json).
+    Returns:
+      per row the matching earlier row with its report's "date" added, or None.
+    """
+    if files is None:
+        files = sorted(RESULTS_DIR.glob("*/train*.json"))
+    found: list[dict[str, Any] | None] = [None] * len(rows)
+    for f in files:
+        try:
+            rep = json.loads(Path(f).read_text())
+        except (OSError, ValueError):
+            continue
+        env = rep.get("env", {}) if isinstance(rep, dict) else {}
+        if env.get("device") != device or not isinstance(rep.get("rows"), list):
+            continue
+        for i, row in enumerate(rows):
+            for old in rep["rows"]:
+                same = all(old.get(k, 1 if k == "runs" else None) == row.get(k) for k in MATCH)
+                if same and old.get("step_ms") and (
+                        found[i] is None or env.get("date", "") >= found[i]["date"]):
+                    found[i] = {**old, "date": env.get("date", "")}
+    return found
 
 
 def synthetic_pool(key: Any, n_traj: int, config: Any) -> Any:
@@ -236,6 +274,9 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                    help="set a config field (repeatable), e.g. --set ode.method=bosh3")
     p.add_argument("--fuse", choices=("auto", "yes", "no"), default="auto",
                    help="steps of a call in one lax.scan (auto: on accelerators only)")
+    p.add_argument("--previous", default=None, metavar="FILE|none",
+                   help="an earlier bench_train JSON to compare with (default: the newest "
+                        "matching one under benchmarks/results/; none: no comparison)")
     p.add_argument("--profile", type=Path, default=None, metavar="DIR",
                    help=f"trace {PROFILE_CALLS} calls of each single-run row into DIR and add "
                         "per-step kernel times (GPU)")
@@ -281,10 +322,20 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
             rows.append(measure(cfg, "residual", spc, repeats, runs=sweep_runs, fuse=fuse,
                                 sweep_vmap=sv))
             print(C.table(rows[-1:], COLUMNS), flush=True)
+    prev_cols = []
+    if args.previous != "none":
+        files = None if args.previous is None else [Path(args.previous)]
+        for row, old in zip(rows, previous_rows(rows, C.env()["device"], files), strict=True):
+            if old is not None:
+                row["prev_step_ms"] = old["step_ms"]
+                row["speedup"] = old["step_ms"] / row["step_ms"]
+                row["prev_date"] = old["date"]
+                prev_cols = ["prev_step_ms", "speedup", "prev_date"]
     shapes = "experiment gpu config" if args.experiment else f"{dflt['preset']} preset"
     prof_cols = ["kernel_ms", "busy_ms"] if args.profile is not None else []
     result = C.report(f"train: fused train calls ({shapes} shapes)", rows,
-                      args.out, columns=COLUMNS + ["peak_mem_gb"] + prof_cols, notes=[
+                      args.out, columns=COLUMNS + ["peak_mem_gb"] + prof_cols + prev_cols,
+                      notes=[
                         "synthetic pool with the preset's shapes; step_ms = median call / "
                         "steps_per_call; train_min = trace + compile + steps x step time",
                         "ode_steps grows as the latent dynamics are learnt: a trained model's "
