@@ -1,5 +1,6 @@
 """Test-wide settings: JAX's persistent compilation cache, so a second run skips XLA compiles."""
 
+import gc
 import os
 from pathlib import Path
 
@@ -13,6 +14,16 @@ jax.config.update("jax_compilation_cache_dir", str(_CACHE))
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 0)
 jax.config.update("jax_persistent_cache_min_entry_size_bytes", -1)
 os.environ.setdefault("MUJOCO_GL", "osmesa")
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _free_compiled_programs():
+    """Frees each test module's compiled XLA programs after it. Every XLA:CPU executable holds
+    memory maps of its own; the whole suite's executables in one process reached the kernel's
+    limit (vm.max_map_count, 65530), and the next compile or cache load crashed the process."""
+    yield
+    jax.clear_caches()
+    gc.collect()
 
 
 def _renderer_problem() -> str | None:
