@@ -877,6 +877,9 @@ class TaskConfig:
         square in xy, else 180; capsule: 180; sphere: any yaw; mesh: 360);
       reach: the pusher within pos_tol_m, its yaw within yaw_tol_deg and the finger angle
         within finger_tol_deg of the goal.
+    coverage > 0 (push_pose only) replaces push_pose's rule by Push-T's: the object's footprint
+    covers at least this share of the goal footprint's area (Push-T: 0.95; the object must be
+    made of upright boxes, e.g. the T and L presets; control/tasks.py, `coverage`).
     """
 
     name: str = "push"
@@ -889,6 +892,7 @@ class TaskConfig:
     finger_tol_deg: float = 15.0
     min_goal_dist_m: float = 0.04
     candidates: int = 4
+    coverage: float = 0.0
 
     def __post_init__(self):
         o = "TaskConfig"
@@ -902,6 +906,9 @@ class TaskConfig:
         _check_range(o, "finger_tol_deg", self.finger_tol_deg, 0.0, 180.0, lo_open=True)
         _check_range(o, "min_goal_dist_m", self.min_goal_dist_m, 0.0, 1.0)
         _check_int(o, "candidates", self.candidates, 1, 64)
+        _check_range(o, "coverage", self.coverage, 0.0, 1.0)
+        if self.coverage > 0 and self.name != "push_pose":
+            _fail(o, "coverage", self.coverage, "0 unless name='push_pose' (Push-T's rule)")
 
 
 @dataclass(frozen=True)

@@ -183,7 +183,7 @@ def init_controller(ctrl: Controller, env: Env, model: api.Model | None,
 def init_tracker(b: int) -> Tracker:
     nan = jnp.full((b,), jnp.nan, jnp.float32)
     final = {k: nan for k in ("pos_m", "yaw_rad", "pusher_pos_m", "pusher_yaw_rad",
-                              "finger_rad")}
+                              "finger_rad", "coverage")}
     return Tracker(done=jnp.zeros((b,), bool), t_success=jnp.full((b,), -1, jnp.int32),
                    final=final, frames=jnp.zeros((b,), jnp.int32))
 
@@ -269,7 +269,7 @@ def execute(task: TaskConfig, env: Env, state: EnvState, episodes: tasks.Episode
 
     def score(tr, f):
         pose = tasks.pose_of(env.st, qpos[f])
-        err = tasks.errors(pose, episodes.goal, episodes.yaw_period)
+        err = tasks.errors(pose, episodes.goal, episodes.yaw_period, episodes.footprint)
         t = t0 + f + 1
         live = ~tr.done & (t <= task.time_limit_frames)
         ok = tasks.success(task, err) & (state.status == ro.STATUS_OK) & live
@@ -316,6 +316,7 @@ def _records(ctrl: Controller, env: Env, episodes: tasks.Episode, tracker: Track
             "final_pusher_pos_err_m": f["pusher_pos_m"],
             "final_pusher_yaw_err_deg": math.degrees(f["pusher_yaw_rad"]),
             "final_finger_err_deg": math.degrees(f["finger_rad"]),
+            "final_coverage": f["coverage"] if math.isfinite(f["coverage"]) else None,
             "goal_dist_m": float(goal_dist[i]),
             "pred_err": float(pred[i]) if ctrl.kind == "latent" else None,
         })

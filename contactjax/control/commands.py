@@ -32,6 +32,8 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from tqdm.auto import tqdm
+
 from contactjax._args import positive_int, seed_int
 from contactjax._files import atomic_write_text
 from contactjax.config import (
@@ -43,6 +45,7 @@ from contactjax.config import (
     TaskConfig,
     preset,
     to_dict,
+    with_overrides,
 )
 from contactjax.control import closed_loop, report, tasks
 from contactjax.control import env as envlib
@@ -105,6 +108,15 @@ def add_control_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentP
                                        "each goal")):
         parser.add_argument(f"--{name}", type=positive_int, default=None,
                             help=f"{what} (default: PlannerConfig's / TaskConfig's)")
+    parser.add_argument("--coverage", type=float, default=None, metavar="SHARE",
+                        help="push_pose: success when the object covers this share of the goal "
+                             "footprint's area (Push-T's rule: 0.95; objects of upright boxes, "
+                             "e.g. --set sim.objects.0.kind=compound --set "
+                             "sim.objects.0.shape=T)")
+    parser.add_argument("--set", dest="overrides", action="append", default=[],
+                        metavar="PATH=VALUE",
+                        help="set a field of --preset's Config, the environment of --model "
+                             "without --run (repeatable)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     return parser
 
@@ -143,6 +155,8 @@ def _settings(args: argparse.Namespace) -> tuple[Any, Any, int, int]:
         task["time_limit_frames"] = args.time_limit or QUICK["time_limit"]
     if args.goal_frames is not None:
         task["goal_frames"] = args.goal_frames
+    if args.coverage is not None:
+        task["coverage"] = args.coverage
     batch = args.batch or (QUICK["batch"] if quick else 16)
     gifs = args.gifs if args.gifs is not None else (QUICK["gifs"] if quick else 2)
     if gifs < 0:
@@ -279,13 +293,13 @@ def collect(out: Path) -> list[dict]:
 
 def control_command(args: argparse.Namespace) -> int:
     """Runs `contactjax control`; returns 0 (ValueError for bad arguments: the CLI prints it)."""
-    from tqdm.auto import tqdm
-
-
     if not args.run and not args.model:
         raise ValueError("give --run RUN (a trained model) and/or --model oracle|none|random")
     planner, task_over, batch, gifs = _settings(args)
-    fallback = preset(args.preset)
+    if args.overrides and args.run:
+        raise ValueError("--set changes the environment of --model only; with --run the "
+                         "environment is the run's (its config.json)")
+    fallback = with_overrides(preset(args.preset), args.overrides)
     learned = [_load_learned(r, args.checkpoint) for r in args.run]
     names = [n for _, _, n in learned]
     if len(set(names)) != len(names):

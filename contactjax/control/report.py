@@ -77,6 +77,8 @@ def summarize(records: Sequence[dict], timings: Sequence[dict], setup: dict) -> 
         "final_pusher_pos_err_cm": cm("final_pusher_pos_err_m"),
         "final_pusher_yaw_err_deg": _stats([r["final_pusher_yaw_err_deg"] for r in records]),
         "final_finger_err_deg": _stats([r["final_finger_err_deg"] for r in records]),
+        # episode files written before the coverage rule have no coverage
+        "final_coverage": _stats([r.get("final_coverage") for r in records]),
         "time_to_success_s": _stats([r["time_to_success_s"] for r in records]),
         "pred_err": _stats([r["pred_err"] for r in records]),
         "flagged": sum(int(r["status"] != 0) for r in records),
@@ -135,8 +137,8 @@ def write_report(out: Path, summaries: Sequence[dict], notes: Sequence[str] = ()
     atomic_write_text(out / "results.json", json.dumps({"results": list(summaries)}, indent=2))
     plot_success(out / "success_vs_time.png", summaries)
     head = ("| model | planner | task | episodes | success (95% Wilson) | final pos err cm "
-            "(median) | final yaw err deg (median) | time to success s (median) | plan ms/step "
-            "(batch) | plan Hz | one-step latent err |")
+            "(median) | final yaw err deg (median) | final coverage (median) | time to success s "
+            "(median) | plan ms/step (batch) | plan Hz | one-step latent err |")
     lines = ["# Closed-loop control", "", *notes, "", head, "|" + "---|" * (head.count("|") - 1)]
     for s in summaries:
         lo, hi = s["success_rate_ci95"]
@@ -146,6 +148,7 @@ def write_report(out: Path, summaries: Sequence[dict], notes: Sequence[str] = ()
             f"{s['success_rate']:.2f} [{lo:.2f}, {hi:.2f}] | "
             f"{_fmt(s['final_pos_err_cm']['median'])} | "
             f"{_fmt(s['final_yaw_err_deg']['median'], '.1f')} | "
+            f"{_fmt(s['final_coverage']['median'], '.3f')} | "
             f"{_fmt(s['time_to_success_s']['median'])} | "
             f"{_fmt(p['median'], '.1f')} ({p['batch']}) | {_fmt(s['plan_hz'], '.1f')} | "
             f"{_fmt(s['pred_err']['mean'], '.3g')} |")

@@ -15,6 +15,15 @@ held still): a goal is a configuration, not a motion, so its latent should carry
 Yaw errors are taken modulo the object's symmetry (`yaw_period`): a box turned by 180 degrees
 (90 when its sampled footprint is square) looks the same, a sphere has no visible yaw, a lying
 capsule repeats every 180 degrees; a mesh is taken as asymmetric.
+
+Push-T's rule (TaskConfig.coverage > 0, `push_pose` only): success is the share of the goal
+footprint's area that the object's footprint covers, top-down. Each episode carries its object's
+`Footprint` in the body frame: its box parts (the layout at the episode's sampled size, as the
+simulator places them) and a grid of FOOTPRINT_GRID^2
+points over their bounding rectangle, weighted 1 inside a part. Coverage of a pose is the
+weighted share of the goal's points (placed at the goal pose) that fall inside a part at that
+pose: the overlap area over the goal area, to the grid's resolution (both footprints have the
+same area).
 """
 
 from __future__ import annotations
@@ -34,6 +43,8 @@ from contactjax.sim import rollout as ro
 
 # A box is "square in xy" when its two footprint half-sizes agree to this relative tolerance.
 SQUARE_RTOL = 1e-3
+FOOTPRINT_GRID = 48  # footprint sample points per side (coverage to ~1/48 of the extent)
+_BOX = 6  # mujoco.mjtGeom.mjGEOM_BOX
 
 
 class Pose(NamedTuple):
@@ -48,6 +59,18 @@ class Pose(NamedTuple):
     pusher_xy: Array
     pusher_yaw: Array
     finger: Array
+
+
+class Footprint(NamedTuple):
+    """Object 0's top-down footprint in its body frame (leading [n] in a set).
+
+    parts: [G, 6] its box parts (centre x, y, cos and sin of the yaw, half sizes hx, hy);
+    points: [P, 2] a grid over the parts' bounding rectangle; weight: [P] 1 inside a part.
+    """
+
+    parts: Array
+    points: Array
+    weight: Array
 
 
 class Episode(NamedTuple):
@@ -65,6 +88,8 @@ class Episode(NamedTuple):
         pusher (reach).
       goal_actions: [n, goal_frames, 5] the controls of the goal rollout: replayed open loop
         from the start they reach the goal (how the goal was made; never shown to a planner).
+      footprint: Footprint [n] of object 0 (Push-T's coverage), or None when the object has a
+        part that is not a box turned about z only.
     """
 
     index: Array
@@ -77,6 +102,7 @@ class Episode(NamedTuple):
     yaw_period: Array
     goal_dist: Array
     goal_actions: Array
+    footprint: Footprint | None = None
 
 
 def quat_yaw(q: Array) -> Array:
@@ -114,14 +140,62 @@ def wrap_angle(delta: Array, period: Array) -> Array:
     return jnp.where(period > 0, folded, 0.0)
 
 
-def errors(pose: Pose, goal: Pose, period: Array) -> dict[str, Array]:
+def _rotate(c: Array, s: Array, xy: Array) -> Array:
+    """xy [..., 2] rotated by the angle of (cos c, sin s) (broadcast)."""
+    return jnp.stack([c * xy[..., 0] - s * xy[..., 1], s * xy[..., 0] + c * xy[..., 1]], -1)
+
+
+def footprint_of(parts: Array) -> Footprint:
+    """The Footprint of one object from its box parts [G, 6] in its body frame (centre x, y,
+    cos and sin of the part's yaw, half sizes hx, hy)."""
+    half = parts[:, 4:]
+    # the parts' bounding rectangle: each box's extent along body x and y
+    c, s = jnp.abs(parts[:, 2:3]), jnp.abs(parts[:, 3:4])
+    ext = jnp.concatenate([c * half[:, :1] + s * half[:, 1:], s * half[:, :1] + c * half[:, 1:]],
+                          -1)
+    lo, hi = jnp.min(parts[:, :2] - ext, axis=0), jnp.max(parts[:, :2] + ext, axis=0)
+    u = (jnp.arange(FOOTPRINT_GRID) + 0.5) / FOOTPRINT_GRID
+    gx, gy = jnp.meshgrid(lo[0] + u * (hi[0] - lo[0]), lo[1] + u * (hi[1] - lo[1]))
+    points = jnp.stack([gx.ravel(), gy.ravel()], -1)
+    return Footprint(parts=parts, points=points,
+                     weight=_inside(parts, points).astype(jnp.float32))
+
+
+def _inside(parts: Array, points: Array) -> Array:
+    """[P] bool: points [P, 2] (body frame) inside any box part [G, 6]."""
+    d = points[:, None, :] - parts[None, :, :2]
+    local = _rotate(parts[None, :, 2], -parts[None, :, 3], d)
+    return jnp.any(jnp.all(jnp.abs(local) <= parts[None, :, 4:], axis=-1), axis=-1)
+
+
+def coverage(fp: Footprint, pose: Pose, goal: Pose) -> Array:
+    """[...] the share of the goal footprint's area covered by the object's at `pose`.
+
+    fp, pose and goal share their leading axes (one object's Footprint per episode)."""
+    def one(fp, xy, yaw, gxy, gyaw):
+        world = _rotate(jnp.cos(gyaw), jnp.sin(gyaw), fp.points) + gxy
+        body = _rotate(jnp.cos(yaw), -jnp.sin(yaw), world - xy)
+        return jnp.sum(fp.weight * _inside(fp.parts, body)) / jnp.maximum(fp.weight.sum(), 1.0)
+
+    f = one
+    for _ in range(pose.obj_yaw.ndim):
+        f = jax.vmap(f)
+    return f(fp, pose.obj_xy, pose.obj_yaw, goal.obj_xy, goal.obj_yaw)
+
+
+def errors(pose: Pose, goal: Pose, period: Array,
+           footprint: Footprint | None = None) -> dict[str, Array]:
     """Pose errors of `pose` against `goal` (same leading axes; period broadcast).
 
     Returns:
       {"pos_m": object centre distance, "yaw_rad": |object yaw error| modulo period,
-       "pusher_pos_m", "pusher_yaw_rad" (modulo 2 pi), "finger_rad"}, each [...].
+       "pusher_pos_m", "pusher_yaw_rad" (modulo 2 pi), "finger_rad", "coverage": the goal
+       footprint's covered share (NaN without a footprint)}, each [...].
     """
+    cover = (coverage(footprint, pose, goal) if footprint is not None
+             else jnp.full(pose.obj_yaw.shape, jnp.nan))
     return {
+        "coverage": cover,
         "pos_m": jnp.linalg.norm(pose.obj_xy - goal.obj_xy, axis=-1),
         "yaw_rad": jnp.abs(wrap_angle(pose.obj_yaw - goal.obj_yaw, period)),
         "pusher_pos_m": jnp.linalg.norm(pose.pusher_xy - goal.pusher_xy, axis=-1),
@@ -136,6 +210,8 @@ def success(task: TaskConfig, err: dict[str, Array]) -> Array:
     if task.name == "reach":
         return ((err["pusher_pos_m"] <= task.pos_tol_m) & (err["pusher_yaw_rad"] <= yaw_tol)
                 & (err["finger_rad"] <= math.radians(task.finger_tol_deg)))
+    if task.coverage > 0:  # Push-T's rule (push_pose only, TaskConfig checks)
+        return err["coverage"] >= task.coverage
     ok = err["pos_m"] <= task.pos_tol_m
     if task.name == "push_pose":
         ok = ok & (err["yaw_rad"] <= yaw_tol)
@@ -208,13 +284,52 @@ def sample_episodes(env: Env, task: TaskConfig, key: PRNGKey, n: int) -> Episode
     k = env.config.data.K
     goal_frames = jnp.broadcast_to(image[:, None], (n, k, *image.shape[1:]))
     start = jax.tree.map(take, params._replace(plan=None))
+    footprint = _footprints(env, start, task)
     return Episode(
         index=jnp.arange(n, dtype=jnp.int32), start=start, goal_qpos=traj.qpos[:, -1],
         goal=pose_of(st, traj.qpos[:, -1]), goal_frames=goal_frames, goal_mask_m=fr.mask_m,
         goal_mask_e=fr.mask_e,
         yaw_period=yaw_period(st.kinds[0], start.obj_size[:, 0]),
         goal_dist=jnp.asarray(moved.reshape(-1)[pick], jnp.float32),
-        goal_actions=traj.ctrl[:, :-1])
+        goal_actions=traj.ctrl[:, :-1], footprint=footprint)
+
+
+def _object_geoms(st: ro._Static) -> tuple[int, ...]:
+    c = st.compound[0]
+    return tuple(c.geoms) if c is not None else (st.object_geoms[0],)
+
+
+def _footprints(env: Env, start: ro.TrajParams, task: TaskConfig) -> Footprint | None:
+    """Object 0's Footprint [n] at each episode's sampled size, or None unless every part is a
+    box turned about z only (the object lying as the layout draws it).
+
+    Raises:
+      ValueError: task.coverage > 0 and the object has no such footprint.
+    """
+    st, mx = env.st, env.mx
+    g = np.asarray(_object_geoms(st))
+    types, quat = np.asarray(mx.geom_type)[g], np.asarray(mx.geom_quat)[g]
+    if not (np.all(types == _BOX) and np.all(np.abs(quat[:, 1:3]) < 1e-6)):
+        if task.coverage > 0:
+            raise ValueError(f"TaskConfig.coverage={task.coverage}: the coverage rule needs an "
+                             f"object of box parts turned about z only; object 0 "
+                             f"({st.kinds[0]}) has geom types {types.tolist()} (6 = box)")
+        return None
+    n, c = start.obj_size.shape[0], st.compound[0]
+    pos = jnp.broadcast_to(jnp.asarray(np.asarray(mx.geom_pos)[g, :2]), (n, len(g), 2))
+    if c is None:  # one box: its sampled half sizes
+        half = start.obj_size[:, 0, None, :2]
+    elif c.scalable:  # the layout at the sampled scale s (sim.rollout._compound_geoms)
+        scale = start.obj_size[:, 0, 0, None, None]
+        pos = scale * jnp.asarray(c.pos)[None, :, :2]
+        half = scale * jnp.asarray(c.resized_size)[None, :, :2]
+    else:
+        half = jnp.broadcast_to(jnp.asarray(np.asarray(mx.geom_size)[g, :2]), (n, len(g), 2))
+    yaw = 2.0 * np.arctan2(quat[:, 3], quat[:, 0])
+    rot = jnp.broadcast_to(jnp.asarray(np.stack([np.cos(yaw), np.sin(yaw)], -1), jnp.float32),
+                           (n, len(g), 2))
+    parts = jnp.concatenate([pos, rot, half], -1).astype(jnp.float32)
+    return jax.vmap(footprint_of)(parts)
 
 
 def evaluation_set(env: Env, task: TaskConfig) -> Episode:
@@ -227,5 +342,6 @@ def take(episodes: Episode, idx: np.ndarray) -> Episode:
     return jax.tree.map(lambda x: x[np.asarray(idx)], episodes)
 
 
-__all__ = ["Episode", "Pose", "errors", "evaluation_set", "pose_of", "quat_yaw",
-           "sample_episodes", "success", "take", "wrap_angle", "yaw_period"]
+__all__ = ["Episode", "FOOTPRINT_GRID", "Footprint", "Pose", "coverage", "errors",
+           "evaluation_set", "footprint_of", "pose_of", "quat_yaw", "sample_episodes", "success",
+           "take", "wrap_angle", "yaw_period"]

@@ -82,6 +82,8 @@ def test_control_resumes_and_refuses_other_settings(controlled, run_dir, capsys)
     (["control", "--run", "/nonexistent/run"], "neither a run directory nor a shipped model"),
     (["control", "--model", "none", "--episodes", "0"], "expected a positive integer"),
     (["control", "--model", "oracle", "--planner", "grad"], "sampling planners only"),
+    (["control", "--model", "none", "--coverage", "0.9"], "expected 0 unless name='push_pose'"),
+    (["control", "--run", "x", "--set", "sim.yaw_torque=0.5"], "--set changes the environment"),
 ])
 def test_bad_control_arguments_give_one_line_errors(capsys, argv, match):
     rc = cli.main(argv)
