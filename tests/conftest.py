@@ -18,9 +18,10 @@ os.environ.setdefault("MUJOCO_GL", "osmesa")
 
 @pytest.fixture(autouse=True, scope="module")
 def _free_compiled_programs():
-    """Frees each test module's compiled XLA programs after it. Every XLA:CPU executable holds
-    memory maps of its own; the whole suite's executables in one process reached the kernel's
-    limit (vm.max_map_count, 65530), and the next compile or cache load crashed the process."""
+    """Frees each test module's compiled XLA programs after it. Without this the whole suite in
+    one process crashed XLA:CPU in a later compile or cache load (never a module alone); every
+    executable holds memory maps of its own, so the likely limit is vm.max_map_count (65530).
+    With it the maps stay at a few thousand."""
     yield
     jax.clear_caches()
     gc.collect()
