@@ -32,6 +32,8 @@ import sys
 from pathlib import Path
 from typing import Any
 
+import jax
+import numpy as np
 from tqdm.auto import tqdm
 
 from contactjax._args import positive_int, seed_int
@@ -237,8 +239,6 @@ def _check_setup_file(d: Path, record: dict) -> None:
 def _run_setup(setup: Setup, env: Any, episodes: Any, model: Any, args, planner: Any,
                batch: int, gifs: int, bar: Any) -> None:
     """Runs the missing episodes of one setup, batch by batch, writing each when done."""
-    import jax
-    import numpy as np
 
 
     ctrl = closed_loop.Controller(

@@ -234,7 +234,7 @@ def reset(env: Env, key: Array, task, batch: int) -> tuple[EnvState, Obs, object
     Returns:
       (EnvState, Obs, tasks.Episode [B]).
     """
-    from contactjax.control import tasks
+    from contactjax.control import tasks  # tasks imports this module (Env): a cycle at the top
 
     episodes = tasks.sample_episodes(env, task, key, batch)
     state, obs = reset_to(env, episodes.start)

@@ -105,7 +105,7 @@ def label(s: dict) -> str:
 
 def plot_success(path: Path, summaries: Sequence[dict]) -> Path:
     """success-vs-time plot (one line per setup) as a PNG."""
-    import matplotlib
+    import matplotlib  # pyplot is slow to import: only the report needs it
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -202,7 +202,7 @@ def episode_frames(steps: Sequence[dict], j: int, goal_m: np.ndarray, goal_e: np
 
 def write_gif(path: Path, frames: np.ndarray, fps: float, scale: int = 1) -> Path:
     """frames [S, H, W, 3] uint8 as a looping GIF, each pixel `scale` x `scale` (atomic)."""
-    import imageio.v3 as iio
+    import imageio.v3 as iio  # only the GIFs need it
 
     big = frames.repeat(scale, axis=1).repeat(scale, axis=2)
     path.parent.mkdir(parents=True, exist_ok=True)
