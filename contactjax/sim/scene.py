@@ -439,6 +439,53 @@ def _scene_xml(config, mesh_data: dict, compound: dict) -> str:
 """
 
 
+def _rest_mesh_objects(model: mujoco.MjModel, mesh_data: dict, obj_bodies: np.ndarray,
+                       obj_geoms: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Rests each mesh object's lowest vertex on the table (model.body_pos, in place); returns
+    its inertia per unit mass [n_obj, 3] (for randomized masses) and its geom_rbound [n_obj]."""
+    n_obj = len(obj_bodies)
+    mesh_inertia = np.zeros((n_obj, 3))
+    mesh_rbound = np.zeros(n_obj)
+    for i in mesh_data:
+        g = obj_geoms[i]
+        mid = model.geom_dataid[g]
+        va, vn = model.mesh_vertadr[mid], model.mesh_vertnum[mid]
+        v = model.mesh_vert[va:va + vn]
+        # vertices are in the geom frame, the geom frame sits at geom_pos/quat in the body frame
+        rot = np.zeros(9)
+        mujoco.mju_quat2Mat(rot, model.geom_quat[g])
+        vb = v @ rot.reshape(3, 3).T + model.geom_pos[g]
+        model.body_pos[obj_bodies[i], 2] = -vb[:, 2].min() + REF_DZ * i
+        mesh_inertia[i] = model.body_inertia[obj_bodies[i]] / model.body_mass[obj_bodies[i]]
+        mesh_rbound[i] = model.geom_rbound[g]
+    return mesh_inertia, mesh_rbound
+
+
+def _check_mjx(model: mujoco.MjModel, part_object: dict[int, int]) -> None:
+    """Raises ValueError if MJX cannot collide a geom pair of the scene or load the model."""
+    shapes.check_mjx_collisions(model, part_object)
+    try:
+        from mujoco import mjx  # MJX pulls in JAX: only a compiled scene needs it
+
+        mjx.put_model(model)
+    except (ValueError, NotImplementedError) as e:
+        raise ValueError(f"MJX cannot simulate this scene (mjx.put_model failed): {e}") from e
+
+
+def _geom_roles(model: mujoco.MjModel, gid, part_object: dict[int, int]
+                ) -> tuple[np.ndarray, np.ndarray]:
+    """(Role per geom [ngeom], object index per geom, -1 for non-object geoms)."""
+    role = np.full(model.ngeom, Role.HIDDEN, np.int32)
+    object_index = np.full(model.ngeom, -1, np.int32)
+    role[gid("table")] = Role.TABLE
+    role[gid("pusher")] = Role.MANIPULATOR
+    role[gid("finger")] = Role.MANIPULATOR
+    for g, i in part_object.items():
+        role[g] = Role.OBJECT
+        object_index[g] = i
+    return role, object_index
+
+
 def build_scene(config, meshes: dict | None = None) -> Scene:
     """Builds and compiles the 5-DoF pusher scene of the proposal (section IV-C).
 
@@ -488,21 +535,7 @@ def build_scene(config, meshes: dict | None = None) -> Scene:
     obj_geoms = np.array([gid(f"obj{i}") for i in range(n_obj)], np.int32)
     obj_joints = [jid(f"object{i}") for i in range(n_obj)]
 
-    # mesh objects: rest the lowest vertex on the table; inertia per unit mass for randomization
-    mesh_inertia = np.zeros((n_obj, 3))
-    mesh_rbound = np.zeros(n_obj)
-    for i in mesh_data:
-        g = obj_geoms[i]
-        mid = model.geom_dataid[g]
-        va, vn = model.mesh_vertadr[mid], model.mesh_vertnum[mid]
-        v = model.mesh_vert[va:va + vn]
-        # vertices are in the geom frame, the geom frame sits at geom_pos/quat in the body frame
-        rot = np.zeros(9)
-        mujoco.mju_quat2Mat(rot, model.geom_quat[g])
-        vb = v @ rot.reshape(3, 3).T + model.geom_pos[g]
-        model.body_pos[obj_bodies[i], 2] = -vb[:, 2].min() + REF_DZ * i
-        mesh_inertia[i] = model.body_inertia[obj_bodies[i]] / model.body_mass[obj_bodies[i]]
-        mesh_rbound[i] = model.geom_rbound[g]
+    mesh_inertia, mesh_rbound = _rest_mesh_objects(model, mesh_data, obj_bodies, obj_geoms)
     bodies = {i: _compound_body(model, i, config.objects[i], parts, obj_bodies[i])
               for i, parts in compound.items()}
     # stack objects above one another at qpos0 (a valid, non-overlapping reference pose);
@@ -514,22 +547,8 @@ def build_scene(config, meshes: dict | None = None) -> Scene:
 
     part_object = {g: i for i in range(n_obj)
                    for g in (bodies[i].geoms if i in bodies else (int(obj_geoms[i]),))}
-    shapes.check_mjx_collisions(model, part_object)
-    try:
-        from mujoco import mjx
-
-        mjx.put_model(model)
-    except (ValueError, NotImplementedError) as e:
-        raise ValueError(f"MJX cannot simulate this scene (mjx.put_model failed): {e}") from e
-
-    role = np.full(model.ngeom, Role.HIDDEN, np.int32)
-    object_index = np.full(model.ngeom, -1, np.int32)
-    role[gid("table")] = Role.TABLE
-    role[gid("pusher")] = Role.MANIPULATOR
-    role[gid("finger")] = Role.MANIPULATOR
-    for g, i in part_object.items():
-        role[g] = Role.OBJECT
-        object_index[g] = i
+    _check_mjx(model, part_object)
+    role, object_index = _geom_roles(model, gid, part_object)
     kxy = config.actuator_force / XY_REACH
     kz = config.actuator_force / Z_REACH
     return Scene(
