@@ -30,10 +30,13 @@ def ship(run_dir: str | Path, name: str, which: str = "best", max_mb: float = 10
     config = Config.load(Path(run_dir) / api.CONFIG_FILE)
     out = Path(root) / name
     api.save(model, out, config)
-    mb = sum(f.stat().st_size for f in out.iterdir()) / 2**20
-    if mb > max_mb:
-        raise ValueError(f"{out}: {mb:.1f} MB exceeds --max-mb {max_mb}")
+    if _megabytes(out) > max_mb:
+        raise ValueError(f"{out}: {_megabytes(out):.1f} MB exceeds --max-mb {max_mb}")
     return out
+
+
+def _megabytes(directory: Path) -> float:
+    return sum(f.stat().st_size for f in directory.iterdir()) / 2**20
 
 
 def main(argv=None) -> int:
@@ -48,7 +51,7 @@ def main(argv=None) -> int:
     except (OSError, ValueError) as e:
         print(f"ship_model: error: {e}", file=sys.stderr)
         return 2
-    print(f"{out}: {sum(f.stat().st_size for f in out.iterdir()) / 2**20:.2f} MB")
+    print(f"{out}: {_megabytes(out):.2f} MB")
     return 0
 
 
