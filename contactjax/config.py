@@ -4,7 +4,8 @@ Each stage has one dataclass; `Config` bundles them. Every field is checked on c
 and a bad value raises `ValueError` naming the field, the value and the valid range. Configs
 are hashable, so they can be static arguments of `jax.jit`; they round-trip through JSON.
 
-Presets: `quick` (a 2-core CPU, minutes) and `paper` (one GPU).
+Presets: `quick` (a 2-core CPU, minutes), `cpu` (a 2-core CPU, under an hour, staged training)
+and `paper` (one GPU).
 """
 
 from __future__ import annotations
@@ -544,6 +545,11 @@ class ModelConfig:
     # tiled over the low-resolution grid with coordinate channels, broadcast_convs 3x3 convs).
     decoder: Literal["upsample", "broadcast"] = "upsample"
     broadcast_convs: int = 2
+    # decoder_head: "upsample" (the last upsampling, then a 3x3 convolution at full
+    # resolution) or "subpixel" (the convolution at half resolution to 4x the channels, then
+    # `nn.layers.DepthToSpace`: the same receptive field and fewer full-resolution pixels to
+    # convolve, the decoder's costliest layer on a CPU; benchmarks/RESULTS.md).
+    decoder_head: Literal["upsample", "subpixel"] = "upsample"
     # latent_norm: "none" or "layer" (x_m and x_e each standardised over their components).
     latent_norm: Literal["none", "layer"] = "none"
 
@@ -551,6 +557,7 @@ class ModelConfig:
         o = "ModelConfig"
         _check_choice(o, "encoder", self.encoder, {"conv", "coordconv", "keypoints"})
         _check_choice(o, "decoder", self.decoder, {"upsample", "broadcast"})
+        _check_choice(o, "decoder_head", self.decoder_head, {"upsample", "subpixel"})
         _check_choice(o, "latent_norm", self.latent_norm, {"none", "layer"})
         _check_int(o, "n_keypoints", self.n_keypoints, 1, 4096)
         _check_int(o, "broadcast_convs", self.broadcast_convs, 1, 64)
@@ -590,10 +597,55 @@ class LossWeights:
     flow_e: float = 1.0
     contact: float = 1.0
     dynamics: float = 1.0
+    # Not a term of eq. 20: the resting-object prior of staged training's latent stage
+    # (StagedConfig), the mean squared dx_e/dt at frames where nothing touches a resting object.
+    rest: float = 0.0
 
     def __post_init__(self):
         for f in dataclasses.fields(self):
             _check_range("LossWeights", f.name, getattr(self, f.name), 0.0, 1e6)
+
+
+SCHEDULES = ("joint", "staged")
+
+
+@dataclass(frozen=True)
+class StagedConfig:
+    """Staged training (TrainConfig.schedule = "staged", contactjax/train/staged.py).
+
+    1. autoencoder: the encoder, the shared decoder and the contact classifier (on stop-gradient
+       latents) on windows of H = 1 (both times decoded): eq. 20 without L^d, ae_steps steps of
+       ae_batch_size windows at learning rate ae_lr.
+    2. dynamics: the encoder's latents of every frame are cached once; the vector field and the
+       classifier are fitted on windows of those latents, dyn_H window intervals long (0:
+       DataConfig.H): L^d, L^c and the resting-object prior (LossWeights.rest), no CNN in the
+       loop; dyn_steps steps of dyn_batch_size windows at learning rate dyn_lr.
+    3. joint: TrainConfig's own training (eq. 20 on DataConfig's windows: steps, lr, batch)
+       from the two stages' parameters; TrainConfig.steps = 0 skips it.
+
+    rest_flow_px: an object counts as resting at a frame where the contact label is 0 and its
+    largest analytic flow is below this (pixels per frame).
+    """
+
+    ae_steps: int = 2000
+    ae_batch_size: int = 32
+    ae_lr: float = 1e-3
+    dyn_steps: int = 2000
+    dyn_batch_size: int = 128
+    dyn_H: int = 0
+    dyn_lr: float = 3e-3
+    rest_flow_px: float = 0.05
+
+    def __post_init__(self):
+        o = "StagedConfig"
+        for name in ("ae_steps", "dyn_steps"):
+            _check_int(o, name, getattr(self, name), 1, 1 << 30)
+        for name in ("ae_batch_size", "dyn_batch_size"):
+            _check_int(o, name, getattr(self, name), 1, 1 << 20)
+        _check_int(o, "dyn_H", self.dyn_H, 0, 4096)
+        for name in ("ae_lr", "dyn_lr"):
+            _check_range(o, name, getattr(self, name), 0.0, 10.0, lo_open=True)
+        _check_range(o, "rest_flow_px", self.rest_flow_px, 0.0, 100.0, lo_open=True)
 
 
 @dataclass(frozen=True)
@@ -612,12 +664,20 @@ class TrainConfig:
     loss_weights: LossWeights = LossWeights()
     eval_batches: int = 4  # held-out batches (of batch_size windows) per evaluation
     nan_patience: int = 20  # consecutive skipped (non-finite) steps before a run is diverged
+    # "joint": eq. 20 end to end for `steps` steps (the proposal); "staged": StagedConfig's
+    # autoencoder, latent-dynamics and joint stages (contactjax/train/staged.py).
+    schedule: Literal["joint", "staged"] = "joint"
+    staged: StagedConfig = StagedConfig()
 
     def __post_init__(self):
         o = "TrainConfig"
+        _check_choice(o, "schedule", self.schedule, set(SCHEDULES))
+        if not isinstance(self.staged, StagedConfig):
+            _fail(o, "staged", self.staged, "a StagedConfig")
         _check_int(o, "eval_batches", self.eval_batches, 1, 1 << 20)
         _check_int(o, "nan_patience", self.nan_patience, 1, 1 << 30)
-        _check_int(o, "steps", self.steps, 1, 1 << 30)
+        # a staged run may end with its latent stage (no joint fine-tune)
+        _check_int(o, "steps", self.steps, 0 if self.schedule == "staged" else 1, 1 << 30)
         _check_range(o, "lr", self.lr, 0.0, 10.0, lo_open=True)
         _check_int(o, "warmup_steps", self.warmup_steps, 0, 1 << 30)
         _check_range(o, "weight_decay", self.weight_decay, 0.0, 10.0)
@@ -1159,6 +1219,23 @@ def _quick() -> Config:
     )
 
 
+def _cpu() -> Config:
+    # A model that works, trained in under an hour on a 2-core CPU with both kinds (staged
+    # training, contactjax/train/staged.py); every size was chosen by a measured run
+    # (experiments/RESULTS.md, "The cpu preset").
+    return Config(
+        data=DataConfig(n_traj=256, n_frames=60, K=3, H=20, stride=2, batch_size=16,
+                        shard_traj=64, eval_traj=32),
+        render=RenderConfig(width=48, height=48, chunk=512),
+        model=ModelConfig(latent_dim=16, recon_every=4, contact_grad="stop"),
+        train=TrainConfig(schedule="staged", steps=200, lr=3e-4, warmup_steps=20,
+                          steps_per_call=25, eval_every=250, checkpoint_every=250,
+                          staged=StagedConfig(ae_steps=1500, ae_batch_size=32, ae_lr=1e-3,
+                                              dyn_steps=1500, dyn_batch_size=128,
+                                              dyn_lr=3e-3)),
+    )
+
+
 def _paper() -> Config:
     # Sized to converge within 30 minutes on one GPU (benchmarks/RESULTS.md has its times).
     # Reconstruction at every 8th window time: the decoder costs ~8x the encoder per time. The
@@ -1175,11 +1252,12 @@ def _paper() -> Config:
     )
 
 
-PRESETS = {"quick": _quick, "paper": _paper}
+PRESETS = {"quick": _quick, "cpu": _cpu, "paper": _paper}
 
 
 def preset(name: str) -> Config:
-    """The named preset: 'quick' (2-core CPU) or 'paper' (one GPU)."""
+    """The named preset: 'quick' (a 2-core CPU, minutes: checks the pipeline), 'cpu' (a 2-core
+    CPU, under an hour: a model that works) or 'paper' (one GPU)."""
     if name not in PRESETS:
         raise ValueError(f"preset={name!r} is unknown; expected one of {sorted(PRESETS)}")
     return PRESETS[name]()
@@ -1218,12 +1296,13 @@ def resolve(preset_name: str = "quick", path: str | Path | None = None,
 __all__ = [
     "CameraConfig", "Config", "ControlConfig", "CostConfig", "DataConfig", "LossWeights",
     "ModelConfig", "ODEConfig", "ObjectConfig", "PLANNERS", "PRESETS", "PlannerConfig",
-    "RenderConfig", "SimConfig", "TASKS", "TaskConfig", "TrainConfig",
-    "from_dict", "preset", "to_dict", "with_overrides",
+    "RenderConfig", "SCHEDULES", "SimConfig", "StagedConfig", "TASKS", "TaskConfig",
+    "TrainConfig", "from_dict", "preset", "to_dict", "with_overrides",
 
     "BASELINE_KINDS", "CameraConfig", "Config", "ControlConfig", "DataConfig",
     "DecompositionConfig", "DepthNoiseConfig", "EvalConfig", "LossWeights", "ModelConfig",
     "ODEConfig", "OODConfig", "ObjectConfig", "PRESETS", "PartConfig", "PerceptionConfig",
-    "RenderConfig", "SHAPES", "SimConfig", "TrainConfig", "depth_noise_preset", "from_dict",
+    "RenderConfig", "SCHEDULES", "SHAPES", "SimConfig", "StagedConfig", "TrainConfig",
+    "depth_noise_preset", "from_dict",
     "perception_preset", "preset", "resolve", "to_dict", "with_overrides",
 ]

@@ -45,6 +45,10 @@ checkpoint made before these options existed loads and computes the same):
     broadcast_convs 3x3 convolutions to dec_channels[0] (SiLU), then the same conv-then-upsample
     stack and head. It replaces the Dense to the first feature map, whose weights had to store
     a separate map for every position.
+  decoder_head="subpixel": the last upsampling and the full-resolution 3x3 convolution are
+    replaced by a 3x3 convolution at half resolution to 12 channels and a depth-to-space
+    rearrangement (Shi et al. 2016): each output pixel still sees a 3x3 neighbourhood of the
+    half-resolution map, and no convolution runs at full resolution.
   latent_norm="layer": each of x_m and x_e standardised over its latent_dim components (zero
     mean, unit mean square, no learnt scale) at the encoder's output, so L^d cannot be lowered
     by shrinking the latents (the collapse of experiments/RESULTS.md, "Rollout-target
@@ -127,14 +131,15 @@ def _decoder(cfg: ModelConfig, hw: tuple[int, int]) -> nnl.Layer:
     else:
         stem = [("dense", nnl.Dense(h0 * w0 * c0)), ("reshape", nnl.Reshape((h0, w0, c0))),
                 ("act", nnl.Activation(_ACT))]
-    return nnl.serial(
-        *stem,
-        ("up", nnl.serial(*[
-            (name, layer) for i, c in enumerate(cfg.dec_channels) for name, layer in (
-                (f"conv{i}", nnl.Conv2D(c, 3)), (f"{_ACT}{i}", nnl.Activation(_ACT)),
-                (f"up{i}", nnl.Upsample2D(2)))])),
-        ("head", nnl.Conv2D(3, 3)),
-    )
+    sub = cfg.decoder_head == "subpixel"
+    up = [(name, layer) for i, c in enumerate(cfg.dec_channels) for name, layer in (
+        (f"conv{i}", nnl.Conv2D(c, 3)), (f"{_ACT}{i}", nnl.Activation(_ACT)),
+        (f"up{i}", nnl.Upsample2D(2)))]
+    if not sub:
+        return nnl.serial(*stem, ("up", nnl.serial(*up)), ("head", nnl.Conv2D(3, 3)))
+    # the last upsampling is the head's: a convolution to 4 x 3 channels, then depth to space
+    return nnl.serial(*stem, ("up", nnl.serial(*up[:-1])), ("head", nnl.Conv2D(12, 3)),
+                      ("shuffle", nnl.DepthToSpace(2)))
 
 
 def _normalize_latents(cfg: ModelConfig, x: Array) -> Array:

@@ -436,6 +436,35 @@ def Upsample2D(factor: int = 2) -> Layer:
     return Layer(init, apply, "up")
 
 
+def DepthToSpace(factor: int = 2) -> Layer:
+    """Sub-pixel rearrangement (Shi et al. 2016, "pixel shuffle"): channel (a f + b) C' + c of
+    input pixel (i, j) becomes channel c of output pixel (f i + a, f j + b).
+
+    With a Conv2D before it, a learnt upsampling by `factor` whose convolution runs at the low
+    resolution (f^2 fewer output pixels than a full-resolution convolution).
+
+    Shapes: `x: [B, H, W, f^2 C'] -> y: [B, f H, f W, C']`. No params.
+
+    Raises:
+      ValueError: (at init) the channels are not a multiple of factor^2.
+    """
+    _positive_int("DepthToSpace", "factor", factor)
+
+    def init(key: PRNGKey, in_shape: Shape) -> tuple[Shape, PyTree]:
+        b, h, w, c = _check_shape("DepthToSpace", in_shape, ndim=4)
+        if c % (factor * factor):
+            raise ValueError(f"DepthToSpace: {c} input channels; expected a multiple of "
+                             f"factor^2 = {factor * factor}")
+        return (b, h * factor, w * factor, c // (factor * factor)), {}
+
+    def apply(params: PyTree, x: Array) -> Array:
+        b, h, w, c = x.shape
+        y = x.reshape(b, h, w, factor, factor, c // (factor * factor))
+        return y.transpose(0, 1, 3, 2, 4, 5).reshape(b, h * factor, w * factor, -1)
+
+    return Layer(init, apply, "depth_to_space")
+
+
 # ---------------------------------------------------------------------------- normalisation
 
 

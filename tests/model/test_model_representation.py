@@ -29,6 +29,7 @@ BASE = ModelConfig(latent_dim=4, enc_channels=(4, 8), dec_channels=(8, 4))
 VARIANTS = {
     "conv": {}, "coordconv": dict(encoder="coordconv"), "keypoints": dict(encoder="keypoints"),
     "broadcast": dict(decoder="broadcast"), "layer_norm": dict(latent_norm="layer"),
+    "subpixel": dict(decoder_head="subpixel"),
     "keypoints_broadcast": dict(encoder="keypoints", decoder="broadcast", n_keypoints=5,
                                 keypoint_downsample=0, broadcast_convs=1),
 }
@@ -201,6 +202,26 @@ def test_broadcast_decoder_matches_a_reference(variants):
     m, f = ae.decode(params, cfg, HW, jnp.asarray(z))
     np.testing.assert_allclose(m, y[..., 0], rtol=1e-4, atol=1e-5)
     np.testing.assert_allclose(f, y[..., 1:], rtol=1e-4, atol=1e-5)
+
+
+def test_subpixel_head_is_a_half_resolution_conv_then_depth_to_space(variants):
+    cfg, params = variants["subpixel"]
+    dec = params["decoder"]
+    assert dec["head"]["w"].shape == (3, 3, cfg.dec_channels[-1], 12) and "up1" not in dec["up"]
+    z = np.random.default_rng(7).normal(size=(3, 4)).astype(np.float32)
+    h0, w0 = math.ceil(HW[0] / 4), math.ceil(HW[1] / 4)
+    y = jax.nn.silu(jnp.asarray(z) @ dec["dense"]["w"] + dec["dense"]["b"]).reshape(3, h0, w0, 8)
+    y = jax.nn.silu(L.Conv2D(8, 3).apply(dec["up"]["conv0"], y))
+    y = np.repeat(np.repeat(np.asarray(y), 2, axis=1), 2, axis=2)  # the one upsampling left
+    y = np.asarray(jax.nn.silu(L.Conv2D(4, 3).apply(dec["up"]["conv1"], jnp.asarray(y))))
+    y = np.asarray(L.Conv2D(12, 3).apply(dec["head"], jnp.asarray(y)))  # [3, h, w, 12]
+    out = np.zeros((3, 2 * y.shape[1], 2 * y.shape[2], 3), np.float32)
+    for a in range(2):
+        for b in range(2):
+            out[:, a::2, b::2] = y[..., (2 * a + b) * 3:(2 * a + b + 1) * 3]
+    m, f = ae.decode(params, cfg, HW, jnp.asarray(z))
+    np.testing.assert_allclose(m, out[:, :HW[0], :HW[1], 0], rtol=1e-4, atol=1e-5)
+    np.testing.assert_allclose(f, out[:, :HW[0], :HW[1], 1:], rtol=1e-4, atol=1e-5)
 
 
 def test_latent_norm_standardises_each_half(variants):

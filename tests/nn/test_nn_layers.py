@@ -230,6 +230,21 @@ def test_dense_and_upsample_match_numpy():
     np.testing.assert_array_equal(up, img.repeat(2, axis=1).repeat(2, axis=2))
 
 
+def test_depth_to_space_moves_each_channel_group_to_its_sub_pixel():
+    f, c = 3, 2
+    x = RNG.normal(size=(2, 4, 5, f * f * c)).astype(np.float32)
+    y = np.asarray(L.DepthToSpace(f).apply({}, jnp.asarray(x)))
+    want = np.zeros((2, 4 * f, 5 * f, c), np.float32)
+    for i in range(4):
+        for j in range(5):
+            for a in range(f):
+                for b in range(f):
+                    want[:, f * i + a, f * j + b] = x[:, i, j, (a * f + b) * c:(a * f + b + 1) * c]
+    np.testing.assert_array_equal(y, want)
+    with pytest.raises(ValueError, match="multiple of factor"):
+        L.DepthToSpace(2).init(jax.random.key(0), (1, 3, 3, 6))
+
+
 def _every_layer():
     img = (-1, 9, 8, 4)
     return [
@@ -239,7 +254,8 @@ def _every_layer():
         (L.ConvTranspose2D(5, 4, stride=2), img),
         (L.ConvTranspose2D(5, 3, stride=3, padding="VALID"), img),
         (L.ConvTranspose2D(5, 3, stride=2, padding=1), img),
-        (L.Upsample2D(3), img), (L.GroupNorm(2), img), (L.LayerNorm(), img),
+        (L.Upsample2D(3), img), (L.DepthToSpace(2), img), (L.GroupNorm(2), img),
+        (L.LayerNorm(), img),
         (L.Relu, img), (L.Gelu, img), (L.Flatten(), img), (L.Reshape((12, 24)), img),
         (L.MLP(3, 8, 2, activation="tanh", norm="layer"), (-1, 4)),
         (L.CNN((8, 16), (3, 5), (2, 1), norm="group", groups=4), img),
