@@ -218,15 +218,9 @@ def gather_windows(pool: Pool, traj: ArrayLike, t0: ArrayLike,
     f_idx = t0[:, None] + jnp.asarray(frame_offsets(data))  # [B, K+H]
     l_idx = t0[:, None] + jnp.asarray(label_offsets(data))  # [B, H+1]
     u_idx = t0[:, None] + jnp.arange(data.H * S)  # [B, H*S]
-    chans = []
-    for ch in pool.channels:
-        if ch == "rgb":
-            chans.append(pool.rgb[n, f_idx].astype(jnp.float32) * RGB_SCALE)
-        else:
-            chans.append(pool.depth[n, f_idx].astype(jnp.float32)[..., None])
     # Flow is stored per frame interval; a window interval is S frames.
     return Batch(
-        frames=jnp.concatenate(chans, axis=-1),
+        frames=_frames(pool, n, f_idx),
         mask_m=pool.mask_m[n, l_idx].astype(jnp.float32),
         mask_e=pool.mask_e[n, l_idx].astype(jnp.float32),
         flow_m=pool.flow_m[n, l_idx].astype(jnp.float32) * S,
@@ -235,6 +229,39 @@ def gather_windows(pool: Pool, traj: ArrayLike, t0: ArrayLike,
         u=pool.ctrl[n, u_idx].astype(jnp.float32),
         dt=jnp.asarray(pool.dt, jnp.float32),
     )
+
+
+def _frames(pool: Pool, n: Array, f_idx: Array) -> Array:
+    """float32 frames pool[n, f_idx] ([B, F, Hh, Wh, C]; rgb in [0, 1], depth in metres)."""
+    chans = []
+    for ch in pool.channels:
+        if ch == "rgb":
+            chans.append(pool.rgb[n, f_idx].astype(jnp.float32) * RGB_SCALE)
+        else:
+            chans.append(pool.depth[n, f_idx].astype(jnp.float32)[..., None])
+    return jnp.concatenate(chans, axis=-1)
+
+
+def frame_stacks(pool: Pool, traj: ArrayLike, t: ArrayLike,
+                 config: Config | DataConfig) -> Array:
+    """The encoder inputs of times `t` of trajectories `traj`: the K frames t - (K-1) S, ..., t.
+
+    Pure and jit-able; the frames are exactly those `gather_windows` gives for a window time t.
+    Indices are not checked inside jit (t >= (K-1) S is the caller's to ensure).
+
+    Args:
+      pool: the trajectories.
+      traj: [B] int trajectory indices (or a scalar, broadcast against t).
+      t: [B] int frame indices.
+      config: K and stride (a Config or its DataConfig).
+    Returns:
+      [B, K, Hh, Wh, C] float32 frames.
+    """
+    data = data_config(config)
+    t = jnp.asarray(t)
+    n = jnp.broadcast_to(jnp.asarray(traj), t.shape)[:, None]
+    f_idx = t[:, None] + (jnp.arange(data.K) - (data.K - 1)) * data.stride  # [B, K]
+    return _frames(pool, n, f_idx)
 
 
 def sample_indices(pool: Pool, key: PRNGKey,
@@ -246,7 +273,8 @@ def sample_indices(pool: Pool, key: PRNGKey,
     trajectory is usable, every index is 0 (check `pool_counts` on the host first).
 
     Args:
-      pool: the trajectories (only `ok` and the frame count are used).
+      pool: the trajectories (only `ok` and the frame count `n_frames` are used, so a
+        `train.latents.LatentPool` also does).
       key: PRNG key.
       config: window sizes; `batch_size` indices are drawn.
     Returns:
@@ -292,6 +320,7 @@ def pool_counts(pool: Pool) -> dict[str, int | float]:
             "visible_fraction": float(vis.mean()) if vis.size else 0.0}
 
 
-__all__ = ["Batch", "Pool", "all_windows", "frame_offsets", "gather_windows", "label_offsets",
+__all__ = ["Batch", "Pool", "all_windows", "frame_offsets", "frame_stacks", "gather_windows",
+           "label_offsets",
            "data_config", "pool_counts", "sample_batch", "sample_indices", "spread_windows",
            "start_range"]

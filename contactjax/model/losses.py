@@ -197,18 +197,7 @@ def loss_terms(params: PyTree, spec: ModelSpec, batch: Batch, *,
     S = batch.u.shape[1] // H
 
     x = model.encode_times(params, spec, batch.frames)  # [B, H+1, 2d]
-
-    sel = slice(None, None, cfg.recon_every)  # the decoded window times
-    dec = model.decode(params, spec, x[:, sel])
-    mask_m, mask_e = batch.mask_m[:, sel], batch.mask_e[:, sel]
-    # each term under its part's scope, as the model's functions (profiles group by scope)
-    with jax.named_scope("decoder"):
-        terms = {
-            "mask_m": mask_loss(dec["mask_m"], mask_m),
-            "mask_e": mask_loss(dec["mask_e"], mask_e),
-            "flow_m": flow_loss(dec["flow_m"], batch.flow_m[:, sel], mask_m),
-            "flow_e": flow_loss(dec["flow_e"], batch.flow_e[:, sel], mask_e),
-        }
+    terms = _reconstruction_terms(params, spec, batch, x, cfg.recon_every)
     x_c = jax.lax.stop_gradient(x) if cfg.contact_grad == "stop" else x
     c_logits = model.contact_logits(params, spec, x_c)
     with jax.named_scope("classifier"):
@@ -230,12 +219,117 @@ def loss_terms(params: PyTree, spec: ModelSpec, batch: Batch, *,
     return terms
 
 
+def _reconstruction_terms(params: PyTree, spec: ModelSpec, batch: Batch, x: Array,
+                          every: int) -> dict[str, Array]:
+    """Eqs. 14 and 15 for both halves of x [B, H+1, 2d] at every `every`-th window time."""
+    sel = slice(None, None, every)  # the decoded window times
+    dec = model.decode(params, spec, x[:, sel])
+    mask_m, mask_e = batch.mask_m[:, sel], batch.mask_e[:, sel]
+    # each term under its part's scope, as the model's functions (profiles group by scope)
+    with jax.named_scope("decoder"):
+        return {
+            "mask_m": mask_loss(dec["mask_m"], mask_m),
+            "mask_e": mask_loss(dec["mask_e"], mask_e),
+            "flow_m": flow_loss(dec["flow_m"], batch.flow_m[:, sel], mask_m),
+            "flow_e": flow_loss(dec["flow_e"], batch.flow_e[:, sel], mask_e),
+        }
+
+
+AUTOENCODER_TERMS = ("mask_m", "mask_e", "flow_m", "flow_e", "contact")
+
+
+def autoencoder_terms(params: PyTree, spec: ModelSpec, batch: Batch, *,
+                      stats: bool = False) -> dict[str, Array]:
+    """Eq. 20 without L^d (staged training's first stage): AUTOENCODER_TERMS on a Batch.
+
+    Every window time is encoded and decoded (ModelConfig.recon_every is not applied: these
+    windows are short); the contact classifier reads stop-gradient latents, whatever
+    ModelConfig.contact_grad says, so the encoder is shaped by the images alone.
+
+    Args:
+      params: {"autoencoder": ..., "dynamics": {"classifier": ...}} (a full model's params
+        also do: the vector field is not read).
+      spec, batch: as `loss_terms`.
+      stats: also return "latent_std" and "contact_acc" (see `loss_terms`).
+
+    Returns:
+      {name: [] float32} for AUTOENCODER_TERMS (and the diagnostics).
+    """
+    if batch.frames.shape[2:] != (spec.height, spec.width, spec.n_channels):
+        raise ValueError(f"batch.frames has shape {batch.frames.shape}; expected "
+                         f"[B, K+H, {spec.height}, {spec.width}, {spec.n_channels}]")
+    x = model.encode_times(params, spec, batch.frames)  # [B, H+1, 2d]
+    terms = _reconstruction_terms(params, spec, batch, x, 1)
+    c_logits = model.contact_logits(params, spec, jax.lax.stop_gradient(x))
+    with jax.named_scope("classifier"):
+        terms["contact"] = contact_loss(c_logits, batch.contact)
+    if stats:
+        terms["latent_std"] = jnp.mean(jnp.std(x.reshape(-1, spec.state_dim), axis=0))
+        terms["contact_acc"] = jnp.mean(((c_logits > 0) == (batch.contact > 0.5))
+                                        .astype(jnp.float32))
+    return terms
+
+
+LATENT_TERMS = ("dynamics", "contact", "rest")
+
+
+def latent_terms(params: PyTree, spec: ModelSpec, x: Array, u: Array, contact: Array,
+                 rest: Array, dt: Array, *, stats: bool = False) -> dict[str, Array]:
+    """Staged training's second stage: L^d, L^c and the resting-object prior on cached latents.
+
+    Args:
+      params: {"dynamics": ...} (a full model's params also do: the autoencoder is not read).
+      spec: the model spec.
+      x: [B, H+1, 2d] float, the encoder's latents at the window times t_0..t_H (S frames
+        apart), fixed targets: eq. 19 has nothing to move but the vector field.
+      u: [B, H*S, control_dim] float, the controls of the frame intervals.
+      contact: [B, H+1] float in {0, 1}, the contact labels at the window times.
+      rest: [B, H+1] float in {0, 1}, 1 where the object rests untouched (StagedConfig).
+      dt: [] float, seconds per frame.
+      stats: also return "ode_steps", "ode_error" and "contact_acc".
+
+    Returns:
+      {"dynamics": eq. 19 from x(t_0); "contact": eq. 16 at every time; "rest": the mean over
+      resting times t_0..t_{H-1} of the squared object-half displacement that the vector field
+      predicts over one window interval, (S dt dx_e/dt)^2 averaged over the d components (0 when
+      nothing rests)}, [] float32 each.
+    """
+    n_times = x.shape[1]
+    H = n_times - 1
+    if x.ndim != 3 or x.shape[-1] != spec.state_dim or H < 1:
+        raise ValueError(f"x has shape {x.shape}; expected [B, H+1 >= 2, {spec.state_dim}]")
+    if u.ndim != 3 or u.shape[0] != x.shape[0] or u.shape[1] % H or u.shape[2] != spec.control_dim:
+        raise ValueError(f"u has shape {u.shape}; expected [B={x.shape[0]}, H*S (a multiple of "
+                         f"H={H}), {spec.control_dim}]")
+    S = u.shape[1] // H
+    dt = jnp.asarray(dt, jnp.float32)
+    ts = jnp.arange(H * S + 1, dtype=jnp.float32) * dt
+    roll = model.rollout(params, spec, x[:, 0], u, ts)
+    with jax.named_scope("ode"):
+        terms = {"dynamics": rollout_loss(roll.x[:, S::S], x[:, 1:])}
+    c_logits = model.contact_logits(params, spec, x)
+    with jax.named_scope("classifier"):
+        terms["contact"] = contact_loss(c_logits, contact)
+    d = spec.latent_dim
+    f_e = model.vector_field(params, spec, x[:, :H], u[:, ::S])[..., d:]  # [B, H, d]
+    w = rest[:, :H].astype(jnp.float32)
+    drift = jnp.mean(jnp.square(S * dt * f_e), axis=-1)
+    terms["rest"] = jnp.sum(w * drift) / jnp.maximum(jnp.sum(w), 1.0)
+    if stats:
+        terms["ode_steps"] = roll.num_steps.astype(jnp.float32)
+        terms["ode_error"] = roll.max_error.astype(jnp.float32)
+        terms["contact_acc"] = jnp.mean(((c_logits > 0) == (contact > 0.5)).astype(jnp.float32))
+    return terms
+
+
 def total_loss(terms: dict[str, Array], weights: LossWeights) -> Array:
     """Eq. 20 with per-term weights: sum over TERM_NAMES of weights.<name> * terms[name]."""
     return sum(getattr(weights, n) * terms[n] for n in TERM_NAMES)
 
 
 __all__ = [
-    "ROLLOUT_SCALES", "ROLLOUT_TARGETS", "TERM_NAMES", "contact_loss", "flow_loss",
-    "loss_terms", "mask_loss", "rollout_loss", "sigmoid_cross_entropy", "total_loss",
+    "AUTOENCODER_TERMS", "LATENT_TERMS", "ROLLOUT_SCALES", "ROLLOUT_TARGETS", "TERM_NAMES",
+    "autoencoder_terms", "contact_loss", "flow_loss", "latent_terms", "loss_terms", "mask_loss",
+    "rollout_loss",
+    "sigmoid_cross_entropy", "total_loss",
 ]

@@ -19,7 +19,7 @@ from pathlib import Path
 from contactjax._args import positive_int, seed_int
 from contactjax.config import Config
 from contactjax.nn import serialize
-from contactjax.train import trainer
+from contactjax.train import staged, trainer
 from contactjax.train.checkpoint import checkpoint_path
 from contactjax.train.concurrent import Launch, train_processes
 from contactjax.train.engine import RunResult
@@ -105,9 +105,17 @@ def train_command(args: argparse.Namespace, config: Config, name: str) -> int:
     out = args.out if args.out is not None else Path("runs") / f"train-{name}-{config.model.kind}"
     configs = (sweep_configs(config, parse_sweep(args.sweep, base_seed=config.train.seed))
                if args.sweep else None)
+    staged_run = config.train.schedule == "staged"
+    if staged_run and (configs is not None or args.stream or args.no_resume):
+        raise ValueError("train.schedule=staged: --sweep, --stream and --no-resume are for the "
+                         "joint schedule (a staged run resumes each stage; train seeds one "
+                         "command each)")
     kw = dict(data_dir=args.data, stream=args.stream, resume=not args.no_resume,
               progress=not args.no_progress)
     try:
+        if staged_run:
+            return _summarise(staged.train_staged(config, out, data_dir=args.data,
+                                                  progress=not args.no_progress).results)
         if configs is None:
             return _summarise(trainer.train(config, out, **kw).results)
         if args.processes is not None:

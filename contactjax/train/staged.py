@@ -1,0 +1,348 @@
+"""Staged training (TrainConfig.schedule = "staged", StagedConfig): the autoencoder on frames,
+the latent dynamics on cached latents, then a short joint fine-tune on the whole of eq. 20.
+
+    run_dir/                 the model, as a joint run's: config.json, checkpoint.ckpt,
+                             best.ckpt and metrics.jsonl of the joint stage (`contactjax.load`)
+      stages/autoencoder/    stage 1's run directory (or `ae_dir`, which the main job shares
+                             between the residual model and the black box)
+      stages/dynamics/       stage 2's run directory
+
+1. **autoencoder**: the encoder, the shared decoder and the contact classifier (on
+   stop-gradient latents) on windows of H = 1, eq. 20 without L^d (`losses.autoencoder_terms`).
+   Its parameters are {"autoencoder", "dynamics": {"classifier"}}: no vector field, so one
+   autoencoder serves both model kinds (its config records kind "residual" and nothing of the
+   later stages).
+2. **dynamics**: the stage-1 encoder's latent of every frame of both pools is cached once
+   (`latents.encode_pool`); the vector field of the config's kind and the classifier (from
+   stage 1) are fitted on windows of those latents (`losses.latent_terms`: L^d, L^c and the
+   resting-object prior), so the ODE's training loop has no CNN and its windows can be long.
+3. **joint**: TrainConfig's own training of eq. 20 (steps, lr, DataConfig's windows) from the
+   two stages' parameters, with a fresh optimizer; TrainConfig.steps = 0 ends after stage 2.
+
+Every stage is an ordinary run (`trainer.train_task`): progress, held-out evaluation,
+checkpoints, and an exact resume, so an interrupted staged run resumes in the stage it stopped
+in and ends bitwise equal to an uninterrupted one (the latent cache is a pure function of the
+finished stage 1). A later stage's directory records the digest of the checkpoints it started
+from (`sources.json`) and refuses to resume from other ones.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import time
+from pathlib import Path
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from contactjax._files import atomic_write_text
+from contactjax.config import Config, StagedConfig
+from contactjax.data.windows import gather_windows, sample_batch, spread_windows
+from contactjax.model import dynamics, losses, model
+from contactjax.train import checkpoint as ckpt
+from contactjax.train.engine import FitData, Monitor, RunResult
+from contactjax.train.latents import (
+    LatentPool,
+    encode_pool,
+    gather_latent_windows,
+    sample_latent_windows,
+)
+from contactjax.train.metrics_log import MetricsLog
+from contactjax.train.signals import StopFlag
+from contactjax.train.step import Task, to_host
+from contactjax.train.trainer import (
+    DataSource,
+    TrainResult,
+    eval_indices,
+    fresh_state,
+    make_optimizer,
+    make_pools,
+    load_pools,
+    model_task,
+    raise_if_diverged,
+    train_task,
+)
+
+STAGES = ("autoencoder", "dynamics", "joint")
+STAGES_DIR = "stages"
+SOURCES_FILE = "sources.json"
+
+
+# ---------------------------------------------------------------------------- stage configs
+
+
+def _stage_train(config: Config, steps: int, lr: float, **staged: Any) -> Any:
+    """TrainConfig of a stage: steps and lr set, warm-up capped by the stage's steps, and only
+    the StagedConfig fields the stage reads (so changing a later stage resumes an earlier)."""
+    t = config.train
+    return dataclasses.replace(t, steps=steps, lr=lr, warmup_steps=min(t.warmup_steps, steps),
+                               staged=StagedConfig(**staged))
+
+
+def autoencoder_config(config: Config) -> Config:
+    """The Config of stage 1: windows of H = 1 and ae_batch_size, ae_steps at ae_lr; the model
+    kind fixed to "residual" (the stage trains no vector field)."""
+    s = config.train.staged
+    return config.replace(
+        model=dataclasses.replace(config.model, kind="residual"),
+        data=dataclasses.replace(config.data, H=1, batch_size=s.ae_batch_size),
+        train=_stage_train(config, s.ae_steps, s.ae_lr, ae_steps=s.ae_steps,
+                           ae_batch_size=s.ae_batch_size, ae_lr=s.ae_lr))
+
+
+def dynamics_config(config: Config) -> Config:
+    """The Config of stage 2: windows of dyn_H (0: DataConfig.H) and dyn_batch_size, dyn_steps
+    at dyn_lr."""
+    s = config.train.staged
+    H = s.dyn_H or config.data.H
+    return config.replace(
+        data=dataclasses.replace(config.data, H=H, batch_size=s.dyn_batch_size),
+        train=_stage_train(config, s.dyn_steps, s.dyn_lr, **{
+            f.name: getattr(s, f.name) for f in dataclasses.fields(StagedConfig)}))
+
+
+# ---------------------------------------------------------------------------- stage tasks
+
+
+def _eval_over(terms, gather):
+    """eval_terms over (data, traj [E, B], t0 [E, B]): the mean of `terms` over E batches."""
+    def eval_terms(params, ev):
+        data, traj, t0 = ev
+        out = jax.lax.map(lambda idx: terms(params, gather(data, idx[0], idx[1])), (traj, t0))
+        return {k: jnp.mean(v) for k, v in out.items()}
+
+    return eval_terms
+
+
+def autoencoder_task(config: Config) -> Task:
+    """Stage 1's Task on `autoencoder_config(...)`: params {"autoencoder", "dynamics":
+    {"classifier"}}, terms `losses.AUTOENCODER_TERMS` on windows sampled from a Pool."""
+    spec, data = model.ModelSpec.from_config(config), config.data
+
+    def init(key):
+        p = model.init_params(key, spec)
+        return {"autoencoder": p["autoencoder"],
+                "dynamics": {"classifier": p["dynamics"]["classifier"]}}
+
+    def terms(params, batch):
+        return losses.autoencoder_terms(params, spec, batch, stats=True)
+
+    return Task(init_params=init, loss_terms=terms,
+                sample=lambda pool, key: sample_batch(pool, key, data),
+                batch_size=data.batch_size, term_names=losses.AUTOENCODER_TERMS,
+                eval_terms=_eval_over(terms, lambda p, tr, t0: gather_windows(p, tr, t0, data)),
+                aux_names=("latent_std", "contact_acc"))
+
+
+def dynamics_task(config: Config, classifier: Any) -> Task:
+    """Stage 2's Task on `dynamics_config(...)`: params {"dynamics"} (a fresh vector field of
+    the config's kind, the classifier from stage 1), terms `losses.LATENT_TERMS` on windows
+    sampled from a LatentPool."""
+    spec, data = model.ModelSpec.from_config(config), config.data
+    classifier = jax.tree_util.tree_map(jnp.asarray, classifier)
+
+    def init(key):
+        return {"dynamics": {**dynamics.init_dynamics(key, spec.model), "classifier": classifier}}
+
+    def terms(params, b):
+        return losses.latent_terms(params, spec, b.x, b.u, b.contact, b.rest, b.dt, stats=True)
+
+    return Task(init_params=init, loss_terms=terms,
+                sample=lambda lat, key: sample_latent_windows(lat, key, data),
+                batch_size=data.batch_size, term_names=losses.LATENT_TERMS,
+                eval_terms=_eval_over(terms, lambda lat, tr, t0: gather_latent_windows(
+                    lat, tr, t0, data)),
+                aux_names=("ode_steps", "ode_error", "contact_acc"))
+
+
+def latent_eval_indices(lat: LatentPool, config: Config) -> tuple[np.ndarray, np.ndarray]:
+    """Stage 2's held-out windows: (traj, t0) [eval_batches, batch_size], spread evenly."""
+    E, B = config.train.eval_batches, config.data.batch_size
+    traj, t0 = spread_windows(np.asarray(lat.ok), lat.n_frames, config.data, E * B)
+    return traj.reshape(E, B), t0.reshape(E, B)
+
+
+def cache_latents(params: Any, config: Config, pools: tuple[Any, Any]
+                  ) -> tuple[LatentPool, LatentPool]:
+    """(train, held-out) LatentPools of stage 1's encoder (`latents.encode_pool`)."""
+    spec = model.ModelSpec.from_config(config)
+    enc = jax.jit(encode_pool, static_argnums=(1, 3, 4))
+    flow_px = config.train.staged.rest_flow_px
+    return tuple(enc(params, spec, p, config.data, flow_px) for p in pools)
+
+
+# ---------------------------------------------------------------------------- sources
+
+
+def file_digest(path: str | Path) -> str:
+    """sha256 of a file's bytes (hex)."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def check_sources(run_dir: Path, sources: dict[str, str]) -> None:
+    """Records the digests of the checkpoints a stage starts from (a fresh stage), or checks
+    them against the recorded ones (a stage with a checkpoint).
+
+    Raises:
+      ValueError: the stage was trained from other checkpoints (one line naming the file).
+    """
+    path = run_dir / SOURCES_FILE
+    if ckpt.checkpoint_path(run_dir).exists() and path.exists():
+        old = json.loads(path.read_text())
+        changed = [k for k in sources if old.get(k) != sources[k]]
+        if changed:
+            raise ValueError(f"{run_dir}: trained from another {', '.join(changed)} checkpoint "
+                             f"than the one there now ({path}); remove {run_dir} to train it "
+                             f"again")
+        return
+    run_dir.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(path, json.dumps(sources, indent=2, sort_keys=True))
+
+
+# ---------------------------------------------------------------------------- the driver
+
+
+@dataclasses.dataclass
+class _Stage:
+    """How one stage ended: its RunResult, parameters (host), wall seconds in this process."""
+
+    result: RunResult
+    params: Any
+    wall_s: float
+
+
+def _run_stage(task: Task, config: Config, run_dir: Path, data: FitData, monitor: Monitor,
+               data_s: float | None = None) -> _Stage:
+    t0 = time.perf_counter()
+    state, results = train_task(task, [config], [run_dir], data, monitor=monitor, data_s=data_s)
+    raise_if_diverged(results)
+    return _Stage(results[0], to_host(state.params), time.perf_counter() - t0)
+
+
+def _announce(progress: bool, i: int, text: str) -> None:
+    if progress:
+        print(f"stage {i}/{len(STAGES)}: {text}", flush=True)
+
+
+def _pools(config: Config, source: DataSource) -> tuple[tuple[Any, Any], float | None]:
+    if source.stream:
+        raise ValueError("stream: staged training keeps its data on the device (it caches "
+                         "every frame's latent); drop --stream")
+    if source.pools is not None:
+        return source.pools, None
+    t0 = time.perf_counter()
+    pools = (load_pools(source.data_dir, config) if source.data_dir is not None
+             else make_pools(config))
+    jax.block_until_ready(pools)
+    return pools, time.perf_counter() - t0
+
+
+def train_staged(config: Config, run_dir: str | Path, *, pools: tuple[Any, Any] | None = None,
+                 data_dir: str | Path | None = None, ae_dir: str | Path | None = None,
+                 progress: bool = True, stop: StopFlag | None = None,
+                 timings: dict[str, float] | None = None) -> TrainResult:
+    """Trains the model of `config` in StagedConfig's three stages into `run_dir`, resuming
+    each stage where a previous process left it.
+
+    Args:
+      config: the run; its TrainConfig.schedule must be "staged".
+      run_dir: the model's directory (layout in the module docstring).
+      pools, data_dir: the data (`trainer.DataSource`; default: simulate the pools).
+      ae_dir: stage 1's run directory (default run_dir/stages/autoencoder); a finished one is
+        reused as it is (the main job trains one autoencoder for both kinds).
+      progress: progress bars and a line per stage; stop: a StopFlag (SIGINT/SIGTERM).
+      timings: filled with each stage's seconds in this process ("autoencoder", "cache
+        latents", "dynamics", "joint").
+
+    Returns:
+      TrainResult: the run's result is the last stage reached ("interrupted" if a stop came
+      before the end, "finished" otherwise) and its parameters.
+
+    Raises:
+      TrainingDiverged: a stage's loss stayed non-finite (its last good checkpoint is kept).
+      ValueError: a config that is not staged, streamed data, a stage directory holding a run
+        of another configuration or trained from other checkpoints.
+    """
+    if config.train.schedule != "staged":
+        raise ValueError(f"config.train.schedule={config.train.schedule!r}; train_staged "
+                         f"needs 'staged' (use trainer.train for 'joint')")
+    run_dir = Path(run_dir)
+    stages = run_dir / STAGES_DIR
+    ae_dir = Path(ae_dir) if ae_dir is not None else stages / "autoencoder"
+    timings = {} if timings is None else timings
+    monitor = Monitor(progress=progress, stop=stop if stop is not None else StopFlag())
+    (train_pool, eval_pool), data_s = _pools(config, DataSource(pools=pools, data_dir=data_dir))
+
+    ae_cfg = autoencoder_config(config)
+    _announce(progress, 1, f"autoencoder and contact classifier on frames -> {ae_dir}")
+    traj, t0 = eval_indices(eval_pool, ae_cfg)
+    ae = _run_stage(autoencoder_task(ae_cfg), ae_cfg, ae_dir,
+                    FitData(train=train_pool, eval=(eval_pool, jnp.asarray(traj),
+                                                    jnp.asarray(t0))), monitor, data_s)
+    timings["autoencoder"] = ae.wall_s
+    if ae.result.status != "finished":
+        return TrainResult([ae.result], [ae.params])
+
+    t = time.perf_counter()
+    lat_train, lat_eval = jax.block_until_ready(cache_latents(ae.params, config,
+                                                              (train_pool, eval_pool)))
+    timings["cache latents"] = time.perf_counter() - t
+    dyn_cfg, dyn_dir = dynamics_config(config), stages / "dynamics"
+    ae_digest = file_digest(ckpt.checkpoint_path(ae_dir))
+    check_sources(dyn_dir, {"autoencoder": ae_digest})
+    _announce(progress, 2, f"{config.model.kind} latent dynamics on cached latents -> {dyn_dir}")
+    traj, t0 = latent_eval_indices(lat_eval, dyn_cfg)
+    dyn = _run_stage(dynamics_task(dyn_cfg, ae.params["dynamics"]["classifier"]), dyn_cfg,
+                     dyn_dir, FitData(train=lat_train, eval=(lat_eval, jnp.asarray(traj),
+                                                             jnp.asarray(t0))), monitor)
+    timings["dynamics"] = dyn.wall_s
+    if dyn.result.status != "finished":
+        return TrainResult([dyn.result], [dyn.params])
+
+    params = {"autoencoder": ae.params["autoencoder"], "dynamics": dyn.params["dynamics"]}
+    check_sources(run_dir, {"autoencoder": ae_digest,
+                            "dynamics": file_digest(ckpt.checkpoint_path(dyn_dir))})
+    t = time.perf_counter()
+    task = dataclasses.replace(model_task(config), init_params=lambda key: params)
+    traj, t0 = eval_indices(eval_pool, config)
+    data = FitData(train=train_pool, eval=(eval_pool, jnp.asarray(traj), jnp.asarray(t0)))
+    if config.train.steps == 0:
+        _announce(progress, 3, f"no joint fine-tune (train.steps=0) -> {run_dir}")
+        result = _save_unrefined(task, config, run_dir, params, data)
+        timings["joint"] = time.perf_counter() - t
+        return TrainResult([result], [params])
+    _announce(progress, 3, f"joint fine-tune on eq. 20 ({config.train.steps} steps) -> {run_dir}")
+    joint = _run_stage(task, config, run_dir, data, monitor)
+    timings["joint"] = joint.wall_s
+    return TrainResult([joint.result], [joint.params])
+
+
+def _save_unrefined(task: Task, config: Config, run_dir: Path, params: Any,
+                    data: FitData) -> RunResult:
+    """The stages' parameters as the model (no joint stage): a finished checkpoint at step 0,
+    and one held-out evaluation of eq. 20 in metrics.jsonl for the reports."""
+    state = fresh_state(task, make_optimizer(dataclasses.replace(config.train, steps=1)),
+                        [config], False)
+    ckpt.write_config(run_dir, config)
+    ckpt.save_checkpoint(run_dir, state, config, "finished")
+    log = MetricsLog(run_dir / ckpt.METRICS_FILE)
+    log.truncate_after(-1)
+    terms = to_host(jax.jit(task.eval_terms)(state.params, data.eval))
+    lw = config.train.loss_weights
+    rec = {k: float(v) for k, v in terms.items()}
+    rec["loss"] = sum(getattr(lw, k) * rec[k] for k in losses.TERM_NAMES)
+    log.write({"kind": "eval", "step": 0, **rec})
+    return RunResult(run_dir, "finished", 0, "the stages' parameters, no joint fine-tune", 0)
+
+
+__all__ = ["STAGES", "autoencoder_config", "autoencoder_task", "cache_latents",
+           "check_sources", "dynamics_config", "dynamics_task", "file_digest",
+           "latent_eval_indices", "train_staged"]
