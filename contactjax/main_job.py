@@ -43,17 +43,26 @@ from contactjax.config import Config, EvalConfig
 from contactjax.data import device as data_device
 from contactjax.data.windows import start_range
 from contactjax.eval import report
-from contactjax.eval.evaluate import HELD_OUT, LoadedRun, evaluate_run, pool_windows
+from contactjax.eval.evaluate import (
+    HELD_OUT,
+    DataCache,
+    LoadedRun,
+    evaluate_run,
+    fit_windows,
+    pool_windows,
+    split_windows,
+)
 from contactjax.eval.results import RunEvaluation, Variant
 from contactjax.model import api
 from contactjax.model.losses import TERM_NAMES
 from contactjax.model.model import ModelSpec
-from contactjax.train import trainer
+from contactjax.train import staged, trainer
 from contactjax.train.curves import wall_clock
 from contactjax.train.metrics_log import read_metrics
 from contactjax.train.signals import StopFlag
 
 MODEL_KINDS = ("residual", "blackbox")
+AE_DIR = "autoencoder"  # a staged job's autoencoder stage, shared by both kinds
 MAX_EVAL_BATCHES = 32  # held-out batches (of DataConfig.batch_size windows) evaluated at most
 # Windows per evaluation call: each window encodes and decodes all H+1 of its times, so the
 # paper preset's 256 at once nearly filled an 80 GB card (benchmarks/RESULTS.md).
@@ -63,6 +72,13 @@ EVAL_WINDOWS_PER_CALL = 32
 SMALL_STEPS, SMALL_TRAJ = 4000, 1024
 BRIEF_EVAL = EvalConfig(baselines=(), probe=False, hard_gate=False, ood=None, video=True,
                         batch_size=EVAL_WINDOWS_PER_CALL)
+# `--evaluation full`: what the cpu preset's goals are measured on (issue 31), in minutes on
+# a 2-core CPU: 1 s rollouts of 128 held-out windows, the probe and the baselines fitted on 64
+# training-distribution trajectories, no OOD split or hard gate.
+FULL_EVAL = EvalConfig(horizon_s=1.0, n_traj=64, starts_per_traj=2, batch_size=16,
+                       fit_traj=64, fit_starts=4, baselines=("hold", "dmdc", "edmdc"),
+                       probe=True, hard_gate=False, ood=None, video=True)
+PRESET_EVALUATIONS = {"cpu": FULL_EVAL}
 
 
 # ---------------------------------------------------------------------------- evaluation
@@ -86,17 +102,26 @@ def held_out_windows(config: Config, eval_pool: Any) -> int:
 
 
 def evaluate_model(params: Any, config: Config, eval_pool: Any, run_dir: Path,
-                   step: int) -> RunEvaluation:
-    """The brief evaluation of one trained model on the held-out pool."""
+                   step: int, evaluation: EvalConfig | None = None,
+                   cache: DataCache | None = None) -> RunEvaluation:
+    """One trained model's evaluation: the brief one on the job's held-out pool (evaluation
+    None), or `evaluation`'s on simulated held-out trajectories with the probe and baselines
+    fitted on training-distribution ones (`contactjax.eval`; `cache` shares them between
+    models)."""
     run = LoadedRun(name=config.model.kind, path=run_dir, config=config,
                     spec=ModelSpec.from_config(config), params=params, step=step)
-    ws = pool_windows(eval_pool, config.data, held_out_windows(config, eval_pool))
-    return evaluate_run(run, brief_eval_config(config), {HELD_OUT: ws})
+    if evaluation is None:
+        ws = pool_windows(eval_pool, config.data, held_out_windows(config, eval_pool))
+        return evaluate_run(run, brief_eval_config(config), {HELD_OUT: ws})
+    cache = DataCache() if cache is None else cache
+    fit = fit_windows(run, evaluation, cache) if evaluation.needs_fit else None
+    return evaluate_run(run, evaluation, split_windows(run, evaluation, cache), fit)
 
 
 def curves(ev: RunEvaluation) -> dict[str, Any]:
     """The evaluation's main curves of the soft-gated model, for summary.json."""
-    row = ev.row(HELD_OUT, Variant(ev.kind))
+    split = next(r.split for r in ev.rows)  # the held-out pool's, or the first simulated split
+    row = ev.row(split, Variant(ev.kind))
     ph, sc = row.per_horizon, row.scalars
     return {"horizon_s": ev.horizons_s, "rollout_error": ph["latent_err"],
             "relative_rollout_error": ph["latent_err_rel"], "latent_spread": sc["latent_scale"],
@@ -261,7 +286,8 @@ def _stopped(out: Path, kind: str, result: Any) -> dict[str, Any]:
 
 def run(config: Config, out: str | Path, *, progress: bool = True,
         stop: StopFlag | None = None, name: str | None = None,
-        pools: tuple[Any, Any] | None = None) -> dict[str, Any]:
+        pools: tuple[Any, Any] | None = None,
+        evaluation: EvalConfig | None = None) -> dict[str, Any]:
     """Generates data, trains both models, evaluates them, writes the report and summary.json.
 
     Args:
@@ -272,6 +298,8 @@ def run(config: Config, out: str | Path, *, progress: bool = True,
       name: the report's title (default: out's name).
       pools: (train_pool, eval_pool) to use instead of simulating them (`trainer.make_pools`);
         the shipped models are evaluated only on pools the job simulated itself.
+      evaluation: None for the brief evaluation on the job's held-out pool, else this
+        EvalConfig's on simulated held-out trajectories (`evaluate_model`).
 
     Returns:
       the summary dict ({"status": "finished" | "interrupted", "message", "report", ...}).
@@ -292,13 +320,20 @@ def run(config: Config, out: str | Path, *, progress: bool = True,
     for kind in MODEL_KINDS:
         cfg = config.replace(model=dataclasses.replace(config.model, kind=kind))
         t = time.perf_counter()
-        res = trainer.train(cfg, out / kind, pools=pools, progress=progress, stop=stop)
+        if config.train.schedule == "staged":  # one autoencoder stage for both kinds
+            stage_s: dict[str, float] = {}
+            res = staged.train_staged(cfg, out / kind, pools=pools, ae_dir=out / AE_DIR,
+                                      progress=progress, stop=stop, timings=stage_s)
+            timings.update({f"train {kind}: {k}": v for k, v in stage_s.items()})
+        else:
+            res = trainer.train(cfg, out / kind, pools=pools, progress=progress, stop=stop)
         timings[f"train {kind}"] = time.perf_counter() - t
         if res.results[0].status != "finished":
             return _stopped(out, kind, res.results[0])
         trained[kind] = (cfg, res.params[0], res.results[0].step)
     t = time.perf_counter()
-    evals = {k: evaluate_model(p, c, pools[1], out / k, step)
+    cache = DataCache()
+    evals = {k: evaluate_model(p, c, pools[1], out / k, step, evaluation, cache)
              for k, (c, p, step) in trained.items()}
     timings["evaluate"] = time.perf_counter() - t
     records = {k: read_metrics(out / k / "metrics.jsonl", None) for k in MODEL_KINDS}
@@ -325,11 +360,29 @@ def run(config: Config, out: str | Path, *, progress: bool = True,
 # ---------------------------------------------------------------------------- command
 
 
+EVALUATIONS = ("brief", "full")
+
+
+def job_evaluation(choice: str | None, preset: str | None) -> EvalConfig | None:
+    """The EvalConfig of `contactjax run --evaluation CHOICE` (None: the brief evaluation);
+    without a choice, the preset's (PRESET_EVALUATIONS) or the brief one."""
+    if choice is None:
+        return PRESET_EVALUATIONS.get(preset)
+    if choice not in EVALUATIONS:
+        raise ValueError(f"--evaluation {choice!r}: expected one of {list(EVALUATIONS)}")
+    return FULL_EVAL if choice == "full" else None
+
+
 def add_run_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
     """Adds the arguments of `contactjax run` (besides the shared config options)."""
     parser.add_argument("--out", type=Path, default=None,
                         help="output directory (default: runs/<preset>): residual/ and "
                              "blackbox/ run directories, report.md, summary.json, plots")
+    parser.add_argument("--evaluation", choices=EVALUATIONS, default=None,
+                        help="brief: the job's held-out pool, no baselines or probe; full: "
+                             "simulated held-out trajectories to 1 s with the pose probe and "
+                             "the hold / DMDc / eDMDc baselines (default: full for the cpu "
+                             "preset, brief otherwise)")
     return parser
 
 
@@ -337,8 +390,9 @@ def run_command(args: argparse.Namespace, config: Config, name: str) -> int:
     """`contactjax run`: the main job; returns the exit status (0 done or interrupted with a
     checkpoint written, 1 a model diverged). Bad settings raise ValueError."""
     out = args.out if args.out is not None else Path("runs") / name
+    evaluation = job_evaluation(args.evaluation, args.preset if args.config is None else None)
     try:
-        summary = run(config, out, progress=not args.no_progress)
+        summary = run(config, out, progress=not args.no_progress, evaluation=evaluation)
     except trainer.TrainingDiverged as e:
         print(f"contactjax run: {e}", file=sys.stderr)
         return 1
@@ -349,6 +403,7 @@ def run_command(args: argparse.Namespace, config: Config, name: str) -> int:
     return 0
 
 
-__all__ = ["BRIEF_EVAL", "MODEL_KINDS", "add_run_arguments", "brief_eval_config", "curves",
-           "evaluate_model", "evaluate_shipped", "held_out_windows", "plot_losses", "run",
-           "run_command", "scale_note", "training_sections"]
+__all__ = ["AE_DIR", "BRIEF_EVAL", "EVALUATIONS", "FULL_EVAL", "MODEL_KINDS",
+           "PRESET_EVALUATIONS", "add_run_arguments", "brief_eval_config", "curves",
+           "evaluate_model", "evaluate_shipped", "held_out_windows", "job_evaluation",
+           "plot_losses", "run", "run_command", "scale_note", "training_sections"]
