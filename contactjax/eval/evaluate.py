@@ -315,15 +315,28 @@ def _weighted_confusion(prob: Array, label: Array, w: Array) -> dict[str, Array]
     return {"tp": f(p & g), "fp": f(p & ~g), "fn": f(~p & g), "tn": f(~p & ~g)}
 
 
-@functools.partial(jax.jit, static_argnames=("spec", "yaw_symmetry"))
+REST_FLOW_PX = 0.05  # an untouched object moving less than this (px per frame) rests
+
+
+def rest_mask(batch: Batch, flow_px: float) -> Array:
+    """[B, H+1] float: 1 at window times where the contact label is 0 and the object's largest
+    analytic flow is below flow_px per frame (the batch's flow is per window interval)."""
+    S = batch.u.shape[1] // (batch.contact.shape[1] - 1)
+    speed = jnp.sqrt(jnp.sum(jnp.square(batch.flow_e), axis=-1))
+    still = jnp.max(speed, axis=(-2, -1)) < flow_px * S
+    return (still & (batch.contact < 0.5)).astype(jnp.float32)
+
+
+@functools.partial(jax.jit, static_argnames=("spec", "yaw_symmetry", "rest_flow_px"))
 def rollout_sums(params: PyTree, spec: ModelSpec, batch: Batch, targets: Array | None,
                  x_true: Array, x_hat: Array, probe: pr.LinearProbe | None, valid: Array,
-                 yaw_symmetry: int = 1) -> dict[str, Array]:
+                 yaw_symmetry: int = 1, rest_flow_px: float = REST_FLOW_PX) -> dict[str, Array]:
     """Per-horizon sums of every metric of a rolled-out latent x_hat [B, H+1, 2d].
 
     targets, probe: the probe's targets [B, H+1, 9] and the probe, or both None (no pose
     errors). valid: [B] 1 for real windows, 0 for the padding of a short last batch.
     yaw_symmetry: the object's `probes.yaw_symmetry` (as the targets were made).
+    rest_flow_px: the resting object's flow bound (`rest_mask`) of "latent_err_rest_e".
 
     Returns:
       {metric: [H+1] weighted sums, metric + "/w": [H+1] weights, "tp"/"fp"/"fn"/"tn": [H+1],
@@ -345,6 +358,10 @@ def rollout_sums(params: PyTree, spec: ModelSpec, batch: Batch, targets: Array |
     # (split by the ground-truth contact label at each window time)
     add("latent_err_contact", err, batch.contact)
     add("latent_err_free", err, 1.0 - batch.contact)
+    # what the object half does where nothing moves the object (the drift of f_e, eq. 11)
+    d = spec.latent_dim
+    add("latent_err_rest_e", mt.latent_rollout_error(x_true[..., d:], xs[..., d:]),
+        rest_mask(batch, rest_flow_px))
     dec = md.decode(params, spec, xs)
     for s in ("m", "e"):
         r = mt.reconstruction_metrics(dec[f"mask_{s}"], dec[f"flow_{s}"],
@@ -355,6 +372,9 @@ def rollout_sums(params: PyTree, spec: ModelSpec, batch: Batch, targets: Array |
         add(f"epe_{s}", r.flow_epe, r.flow_weight)
     prob = jax.nn.sigmoid(md.contact_logits(params, spec, xs))
     out.update(_weighted_confusion(prob, batch.contact, w))
+    # the gate's calibration: its mean value at free-motion and at contact times
+    add("gate_free", prob, 1.0 - batch.contact)
+    add("gate_contact", prob, batch.contact)
     if probe is not None:
         for k, v in pr.pose_errors(pr.apply_probe(probe, xs), targets, yaw_symmetry).items():
             add(k, v)
@@ -422,7 +442,7 @@ def _finish_rollout(acc: dict[str, np.ndarray], latent_scale: float
             # NaN where no window defines the value (e.g. every rollout diverged)
             ph[name] = np.where(acc[k] > 0, acc[name] / np.maximum(acc[k], 1e-12),
                                 np.nan).tolist()
-    for k in ("", "_contact", "_free"):
+    for k in ("", "_contact", "_free", "_rest_e"):
         ph[f"latent_err_rel{k}"] = (np.asarray(ph[f"latent_err{k}"])
                                     / max(latent_scale, 1e-12)).tolist()
     conf = mt.Confusion(*(jnp.asarray(acc[k]) for k in ("tp", "fp", "fn", "tn")))

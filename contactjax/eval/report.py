@@ -35,6 +35,12 @@ METRICS: dict[str, tuple[str, str, bool]] = {
     "latent_err_free": ("latent rollout error at times in free motion", "latent units^2", True),
     "latent_err_rel_contact": ("latent rollout error / variance, in contact", "", True),
     "latent_err_rel_free": ("latent rollout error / variance, free motion", "", True),
+    "latent_err_rest_e": ("object-half rollout error where the object rests untouched",
+                          "latent units^2", True),
+    "latent_err_rel_rest_e": ("object-half error / variance, resting object (f_e's drift)", "",
+                              True),
+    "gate_free": ("mean contact probability at free-motion times (rolled out)", "", True),
+    "gate_contact": ("mean contact probability at contact times (rolled out)", "", False),
     "mask_ce_m": ("manipulator mask cross-entropy", "nats/px", True),
     "mask_ce_e": ("object mask cross-entropy", "nats/px", True),
     "iou_m": ("manipulator mask IoU", "", False),
@@ -54,7 +60,7 @@ METRICS: dict[str, tuple[str, str, bool]] = {
     "finger_deg": ("probe: finger angle error", "deg", True),
 }
 TABLE_METRICS = ("latent_err", "latent_err_rel", "latent_err_rel_contact", "latent_err_rel_free",
-                 "iou_m", "iou_e", "mask_ce_e", "epe_m", "epe_e",
+                 "latent_err_rel_rest_e", "gate_free", "gate_contact", "iou_m", "iou_e", "mask_ce_e", "epe_m", "epe_e",
                  "flow_mse_e", "contact_f1", "object_pos_cm", "object_yaw_deg", "pusher_pos_cm")
 PLOT_METRICS = ("latent_err_rel", "latent_err", "iou_e", "iou_m", "epe_e", "epe_m",
                 "contact_f1", "object_pos_cm", "object_yaw_deg", "pusher_pos_cm")
