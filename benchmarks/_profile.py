@@ -18,8 +18,9 @@ per part of the step (the `jax.named_scope` on the op_name path, forward or back
 
 Only device planes ("/device:...") are read, and of them the per-stream lines the profiler
 recorded from the driver ("Stream #..."); the lines it derives from those ("XLA Ops", "XLA
-Modules", ...) would count every kernel twice. A CPU trace has no device plane: the summary then
-says so and holds no numbers. Reads the trace with `jax.profiler.ProfileData` (no TensorBoard).
+Modules", ...) would count every kernel twice. A CPU trace has no device plane: its XLA:CPU
+thunks (one event per HLO instruction on the runtime's executor threads) stand in for kernels.
+Reads the trace with `jax.profiler.ProfileData` (no TensorBoard).
 """
 
 from __future__ import annotations
@@ -59,11 +60,19 @@ def _hlo_op(event: Any) -> str | None:
     return None
 
 
+CPU_PLANE = "/host:CPU"
+CPU_RUNTIME_LINE = "tf_XLAPjRtCpuClient"  # XLA:CPU's executor threads: one event per thunk
+CPU_MARKERS = ("ThreadpoolListener", "end: ")  # thread-pool bookkeeping, not thunks
+
+
 def device_events(xspace: Any) -> dict[str, list[tuple[str, float, float, str | None]]]:
     """{device plane name: [(kernel name, start_ns, end_ns, hlo_op or None)]} of a
     `ProfileData`'s kernels.
 
     Per plane, the "Stream ..." lines if it has any, else every line not in DERIVED_LINES.
+    A trace without a device plane (XLA:CPU) gives its thunks instead, under CPU_PLANE: the
+    events of the runtime's executor threads, each named after its HLO instruction (which is
+    also its hlo_op); a thunk's time includes the Eigen threads it fans out to.
     """
     out = {}
     for plane in xspace.planes:
@@ -74,6 +83,14 @@ def device_events(xspace: Any) -> dict[str, list[tuple[str, float, float, str | 
         use = streams or [ln for ln in lines if ln.name not in DERIVED_LINES]
         out[plane.name] = [(ev.name, float(ev.start_ns), float(ev.start_ns + ev.duration_ns),
                             _hlo_op(ev)) for ln in use for ev in ln.events]
+    if not any(out.values()):
+        for plane in xspace.planes:
+            if plane.name != CPU_PLANE:
+                continue
+            out[CPU_PLANE] = [
+                (ev.name, float(ev.start_ns), float(ev.start_ns + ev.duration_ns), ev.name)
+                for ln in plane.lines if ln.name.startswith(CPU_RUNTIME_LINE)
+                for ev in ln.events if not ev.name.startswith(CPU_MARKERS)]
     return out
 
 
