@@ -1,4 +1,6 @@
-"""The package's dependency graph runs one way along the data path (DESIGN.md)."""
+"""The package's dependency graph runs one way along the data path (README.md, "Layout"): no
+module imports a later stage, no module takes another package's private names, and no
+modules import each other in a cycle (lazy imports inside functions count)."""
 
 from __future__ import annotations
 
@@ -9,7 +11,7 @@ import pytest
 
 PKG = Path(__file__).resolve().parents[1] / "contactjax"
 # Shared by every stage; they import only each other.
-SHARED = ("_args", "_types", "_files", "config", "nn", "ode", "parallel")
+SHARED = ("_args", "_files", "_types", "config", "nn", "ode", "parallel")
 # The data path, in order: a stage imports only from itself, earlier stages and SHARED.
 STAGES = ("sim", "render", "data", "perception", "model", "train", "eval", "control")
 # Above the data path: the public API, the main job, the command line.
@@ -32,10 +34,10 @@ def _rank(unit: str) -> int:
     raise AssertionError(f"contactjax/{unit}: not placed in the layout (tests/test_layout.py)")
 
 
-def _imports(path: Path) -> list[tuple[int, str]]:
+def _imports(tree: ast.AST) -> list[tuple[int, str]]:
     """(line, imported contactjax module) of every import in a file, nested ones included."""
     out = []
-    for node in ast.walk(ast.parse(path.read_text())):
+    for node in ast.walk(tree):
         if isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
             if node.module == "contactjax":  # from contactjax import parallel, ode
                 out += [(node.lineno, f"contactjax.{a.name}") for a in node.names]
@@ -52,11 +54,101 @@ def _modules():
         yield path, ".".join(rel.parts)
 
 
+def _name(module: str) -> str:
+    """The import name of a module file's dotted path (a package's __init__ is the package)."""
+    return module.removesuffix(".__init__")
+
+
+MODULES = {_name(m) for _, m in _modules()}
+
+
+def _private(name: str) -> bool:
+    return name.startswith("_") and not name.startswith("__")
+
+
+def _module_names(tree: ast.AST, known: set[str]) -> dict[str, str]:
+    """{local name: contactjax module} of every name bound to a module by an import."""
+    out = {}
+    for node in ast.walk(tree):
+        if isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
+            for a in node.names:
+                if f"{node.module}.{a.name}" in known:
+                    out[a.asname or a.name] = f"{node.module}.{a.name}"
+        elif isinstance(node, ast.Import):
+            out.update({a.asname: a.name for a in node.names if a.asname and a.name in known})
+    return out
+
+
+def private_uses(tree: ast.AST, me: str, known: set[str]) -> list[tuple[int, str]]:
+    """(line, what) of every private name of another unit that module `me` uses: a private
+    module inside another stage (`contactjax.ode._loop`), `from ... import _name`, or
+    `module._name` of an imported module."""
+    out = []
+    unit = _unit(me)
+    for line, imported in _imports(tree):
+        inner = imported.split(".")[2:]  # a top-level _module (_types) is the package's own
+        if _unit(imported) != unit and any(_private(p) for p in inner):
+            out.append((line, imported))
+    for node in ast.walk(tree):
+        if (isinstance(node, ast.ImportFrom) and node.level == 0 and node.module
+                and node.module.startswith("contactjax") and _unit(node.module) != unit):
+            out += [(node.lineno, f"{node.module}.{a.name}") for a in node.names
+                    if _private(a.name)]
+    aliases = _module_names(tree, known)
+    for node in ast.walk(tree):
+        if (isinstance(node, ast.Attribute) and isinstance(node.value, ast.Name)
+                and node.value.id in aliases and _private(node.attr)
+                and _unit(aliases[node.value.id]) != unit):
+            out.append((node.lineno, f"{aliases[node.value.id]}.{node.attr}"))
+    return out
+
+
+def import_graph(trees: dict[str, ast.AST], known: set[str]) -> dict[str, set[str]]:
+    """{module: the contactjax modules it imports} (`from pkg import sub` is the submodule)."""
+    graph = {}
+    for me, tree in trees.items():
+        edges = set()
+        for node in ast.walk(tree):
+            if isinstance(node, ast.ImportFrom) and node.level == 0 and node.module in known:
+                for a in node.names:
+                    sub = f"{node.module}.{a.name}"
+                    edges.add(sub if sub in known else node.module)
+            elif isinstance(node, ast.Import):
+                edges.update(a.name for a in node.names if a.name in known)
+        graph[me] = edges - {me}
+    return graph
+
+
+def cycles(graph: dict[str, set[str]]) -> list[list[str]]:
+    """Every import cycle found by a depth-first search, each as [a, b, ..., a]."""
+    state: dict[str, int] = {}  # 1: on the current path, 2: done
+    found, path = [], []
+
+    def visit(u: str) -> None:
+        state[u] = 1
+        path.append(u)
+        for v in sorted(graph.get(u, ())):
+            if state.get(v) == 1:
+                found.append(path[path.index(v):] + [v])
+            elif v not in state:
+                visit(v)
+        path.pop()
+        state[u] = 2
+
+    for u in sorted(graph):
+        if u not in state:
+            visit(u)
+    return found
+
+
+TREES = {_name(m): ast.parse(p.read_text()) for p, m in _modules()}
+
+
 @pytest.mark.parametrize("path, module", list(_modules()), ids=lambda v: str(v))
 def test_no_module_imports_a_later_stage(path, module):
     me = _unit(module)
     mine = _rank(me)
-    for line, imported in _imports(path):
+    for line, imported in _imports(TREES[_name(module)]):
         other = _unit(imported)
         assert other != "cli" or me == "__main__", f"{module}:{line} imports the CLI"
         if me in SHARED:
@@ -66,7 +158,51 @@ def test_no_module_imports_a_later_stage(path, module):
                                           f"stage than {me}")
 
 
+@pytest.mark.parametrize("module", sorted(TREES))
+def test_no_module_uses_another_packages_private_names(module):
+    bad = private_uses(TREES[module], module, MODULES)
+    assert not bad, (f"{module} uses private names of other packages (give the fact a public "
+                     f"name where it is made): {bad}")
+
+
+def test_no_import_cycles():
+    found = cycles(import_graph(TREES, MODULES))
+    assert not found, "import cycles: " + "; ".join(" -> ".join(c) for c in found)
+
+
 def test_the_layout_names_every_folder():
     units = {p.name if p.is_dir() else p.stem for p in PKG.iterdir()
              if (p.is_dir() and (p / "__init__.py").exists()) or p.suffix == ".py"}
     assert units <= set(SHARED) | set(STAGES) | set(TOP), units - set(SHARED + STAGES + TOP)
+
+
+# ---------------------------------------------------------------------------- the checks fail
+
+
+def test_the_private_name_check_catches_each_form():
+    known = {"contactjax.sim", "contactjax.sim.rollout", "contactjax.ode", "contactjax.ode._loop",
+             "contactjax._types"}
+    src = ("from contactjax.sim import rollout as ro\n"
+           "from contactjax.sim.rollout import _static, simulate\n"
+           "from contactjax.ode._loop import integrate\n"
+           "from contactjax._types import Array\n"
+           "def f(st: ro._Static, p):\n"
+           "    return ro.TrajParams(*p)._replace(plan=None), ro.__name__\n")
+    found = private_uses(ast.parse(src), "contactjax.control.env", known)
+    assert sorted(found) == [(2, "contactjax.sim.rollout._static"),
+                             (3, "contactjax.ode._loop"), (5, "contactjax.sim.rollout._Static")]
+    # inside its own package a private name is the package's business
+    assert private_uses(ast.parse(src), "contactjax.sim.scene", known) == [
+        (3, "contactjax.ode._loop")]
+
+
+def test_the_cycle_check_catches_a_lazy_import():
+    known = {"contactjax.control", "contactjax.control.env", "contactjax.control.tasks"}
+    trees = {"contactjax.control.env": ast.parse(
+                 "def reset():\n    from contactjax.control import tasks\n"),
+             "contactjax.control.tasks": ast.parse("from contactjax.control.env import Env\n"),
+             "contactjax.control": ast.parse("")}
+    assert cycles(import_graph(trees, known)) == [
+        ["contactjax.control.env", "contactjax.control.tasks", "contactjax.control.env"]]
+    del trees["contactjax.control.env"]
+    assert cycles(import_graph(trees, known)) == []

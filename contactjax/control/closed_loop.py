@@ -143,7 +143,7 @@ def _baseline_actions(ctrl: Controller, env: Env, episodes: tasks.Episode,
     b = episodes.index.shape[0]
     length = ctrl.n_replans * ctrl.planner.frames_per_replan
     if ctrl.kind == "hold":
-        px, py = env.st.pusher_qpos_adr[:2]
+        px, py = env.facts.pusher_qpos_adr[:2]
         q = episodes.start.qpos0
         u = jnp.zeros((b, N_CTRL)).at[:, 0].set(q[:, px] / XY_REACH).at[:, 1].set(
             q[:, py] / XY_REACH)
@@ -268,7 +268,7 @@ def execute(task: TaskConfig, env: Env, state: EnvState, episodes: tasks.Episode
     t0 = state.t - actions.shape[1]
 
     def score(tr, f):
-        pose = tasks.pose_of(env.st, qpos[f])
+        pose = tasks.pose_of(env.facts, qpos[f])
         err = tasks.errors(pose, episodes.goal, episodes.yaw_period, episodes.footprint)
         t = t0 + f + 1
         live = ~tr.done & (t <= task.time_limit_frames)

@@ -1,9 +1,11 @@
-"""The closed-loop environment: functional `reset` / `step` over `sim` + `render`, batched.
+"""The closed-loop environment: functional `reset_to` / `step` over `sim` + `render`, batched.
 
     env = make_env(config)                        # a Config: sim, render, data.K / data.stride
     state, obs = reset_to(env, start)             # start: TrajParams [B] (tasks.Episode.start)
     state, obs = step(env, state, action)         # action [B, 5] in [-1, 1], held one frame
     obs.frames                                    # [B, K, H, W, C], the model's encoder input
+
+`tasks.reset(env, key, task, B)` samples a task's start/goal pairs and starts them here.
 
 The physics is the dataset's: each step is one `sim.rollout.step_frame` (frame_skip MJX steps
 with the action held, the finger's sensors, the contact label), and each frame is rendered by
@@ -43,6 +45,7 @@ from contactjax.render.labels import (
     render_frame,
 )
 from contactjax.sim import rollout as ro
+from contactjax.sim.facts import SceneFacts, scene_facts
 from contactjax.sim.scene import N_CTRL, build_scene
 
 
@@ -54,14 +57,14 @@ class Env:
       mx: the nominal MJX model (per-episode object fields come from EnvState.params).
       render: the RenderScene of the dataset's camera.
       config: (static) the Config: sim, render, data.K and data.stride.
-      st: (static) the sim's static scene facts (`sim.rollout._static`).
+      facts: (static) the scene's SceneFacts (`sim.facts`): addresses, kinds, layouts.
       root_ids: (static) body_rootid of the scene's MjModel.
     """
 
     mx: mjx.Model
     render: RenderScene
     config: Config = dataclasses.field(metadata=dict(static=True))
-    st: ro._Static = dataclasses.field(metadata=dict(static=True))
+    facts: SceneFacts = dataclasses.field(metadata=dict(static=True))
     root_ids: tuple[int, ...] = dataclasses.field(metadata=dict(static=True))
 
     @property
@@ -81,7 +84,7 @@ class Env:
 
 
 jax.tree_util.register_dataclass(Env, data_fields=["mx", "render"],
-                                 meta_fields=["config", "st", "root_ids"])
+                                 meta_fields=["config", "facts", "root_ids"])
 
 
 class Obs(NamedTuple):
@@ -144,7 +147,7 @@ def make_env(config: Config) -> Env:
         scene = build_scene(config.sim)
         rscene = make_render_scene(scene.model, scene.geoms, scene.camera_name, config.render)
         mx = mjx.put_model(scene.model)
-    return Env(mx=mx, render=rscene, config=config, st=ro._static(scene),
+    return Env(mx=mx, render=rscene, config=config, facts=scene_facts(scene),
                root_ids=tuple(int(b) for b in scene.model.body_rootid))
 
 
@@ -167,23 +170,23 @@ def _obs(env: Env, history: Array, contact: Array) -> Obs:
 
 
 def _reset_one(env: Env, start: ro.TrajParams) -> EnvState:
-    m_i, d = ro.init_data(env.mx, env.st, start)
+    m_i, d = ro.init_data(env.mx, env.facts, start)
     image, view = _render(env, m_i, d)
     return EnvState(data=d, params=start,
                     history=jnp.broadcast_to(image, (env.history, *image.shape)),
                     view=view, contact=jnp.zeros((), bool), t=jnp.zeros((), jnp.int32),
-                    status=ro.status_flags(env.st, start.qpos0, start.qvel0))
+                    status=ro.status_flags(env.facts, start.qpos0, start.qvel0))
 
 
 def _step_one(env: Env, s: EnvState, action: Array) -> EnvState:
-    m_i = ro.model_for(env.mx, env.st, s.params)
-    d, rec = ro.step_frame(m_i, env.st, np.asarray(env.root_ids), s.data,
+    m_i = ro.model_for(env.mx, env.facts, s.params)
+    d, rec = ro.step_frame(m_i, env.facts, np.asarray(env.root_ids), s.data,
                            jnp.clip(action, -1.0, 1.0))
     image, view = _render(env, m_i, d)
     history = jnp.concatenate([s.history[1:], image[None]], axis=0)
     return EnvState(data=d, params=s.params, history=history, view=view,
                     contact=rec["contact"], t=s.t + 1,
-                    status=s.status | ro.status_flags(env.st, d.qpos, d.qvel))
+                    status=s.status | ro.status_flags(env.facts, d.qpos, d.qvel))
 
 
 # one program each (eagerly, a vmapped step would dispatch hundreds of primitives one by one);
@@ -202,7 +205,7 @@ def _step_batch(env: Env, state: EnvState, action: Array) -> EnvState:
 
 
 def _check_start(env: Env, start: ro.TrajParams) -> int:
-    nq = env.st.nq
+    nq = env.facts.nq
     shape = tuple(np.shape(start.qpos0))
     if len(shape) != 2 or shape[1] != nq:
         raise ValueError(f"start.qpos0: expected shape [B, nq={nq}], got {shape}")
@@ -226,19 +229,6 @@ def reset_to(env: Env, start: ro.TrajParams) -> tuple[EnvState, Obs]:
     _check_start(env, start)
     state = _reset_batch(env, start._replace(plan=None))
     return state, _obs(env, state.history, state.contact)
-
-
-def reset(env: Env, key: Array, task, batch: int) -> tuple[EnvState, Obs, object]:
-    """Samples `batch` start/goal pairs of a task from `key` and starts them (host function).
-
-    Returns:
-      (EnvState, Obs, tasks.Episode [B]).
-    """
-    from contactjax.control import tasks  # tasks imports this module (Env): a cycle at the top
-
-    episodes = tasks.sample_episodes(env, task, key, batch)
-    state, obs = reset_to(env, episodes.start)
-    return state, obs, episodes
 
 
 def step(env: Env, state: EnvState, action: Array) -> tuple[EnvState, Obs]:
@@ -279,5 +269,4 @@ def step_many(env: Env, state: EnvState, actions: Array) -> tuple[EnvState, View
     return state, views, qpos
 
 
-__all__ = ["Env", "EnvState", "Obs", "View", "make_env", "observe", "reset", "reset_to", "step",
-           "step_many"]
+__all__ = ["Env", "EnvState", "Obs", "View", "make_env", "observe", "reset_to", "step", "step_many"]

@@ -52,11 +52,11 @@ def rollout_fn(env: Env, action_repeat: int) -> Callable[[OracleState, Array], t
     root_ids = np.asarray(env.root_ids)
 
     def model_fn(x0: OracleState, actions: Array) -> tasks.Pose:
-        m_i = ro.model_for(env.mx, env.st, x0.params)
+        m_i = ro.model_for(env.mx, env.facts, x0.params)
 
         def act(d, u):
             def frame(d, _):
-                return ro.step_frame(m_i, env.st, root_ids, d, u, record=False)[0], None
+                return ro.step_frame(m_i, env.facts, root_ids, d, u, record=False)[0], None
 
             d, _ = jax.lax.scan(frame, d, None, length=action_repeat)
             return d, d.qpos
@@ -65,7 +65,7 @@ def rollout_fn(env: Env, action_repeat: int) -> Callable[[OracleState, Array], t
             _, qpos = jax.lax.scan(act, x0.data, u_seq)
             return jnp.concatenate([x0.data.qpos[None], qpos], axis=0)
 
-        return tasks.pose_of(env.st, jax.vmap(one)(actions))
+        return tasks.pose_of(env.facts, jax.vmap(one)(actions))
 
     return model_fn
 

@@ -1,4 +1,5 @@
-"""Control tasks (reach, push, push_pose): seeded start/goal sets, pose errors, success.
+"""Control tasks (reach, push, push_pose): seeded start/goal sets, pose errors, success, and
+`reset` (sample a set from a key and start it in the env).
 
 A goal is reachable by construction (as DINO-WM makes its goals): from the start, the dataset's
 own control generator runs for TaskConfig.goal_frames frames in MJX, the scripted
@@ -37,9 +38,10 @@ import numpy as np
 
 from contactjax._types import Array, PRNGKey
 from contactjax.config import TaskConfig
-from contactjax.control.env import Env
+from contactjax.control.env import Env, EnvState, Obs, reset_to
 from contactjax.render.labels import FrameState, image_channels, render_states
 from contactjax.sim import rollout as ro
+from contactjax.sim.facts import SceneFacts
 
 # A box is "square in xy" when its two footprint half-sizes agree to this relative tolerance.
 SQUARE_RTOL = 1e-3
@@ -111,13 +113,13 @@ def quat_yaw(q: Array) -> Array:
     return jnp.arctan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
 
 
-def pose_of(st: ro._Static, qpos: Array) -> Pose:
-    """The Pose of states qpos [..., nq]."""
-    a = st.object_qpos_adr[0]
-    px, py, _, pyaw = st.pusher_qpos_adr
+def pose_of(facts: SceneFacts, qpos: Array) -> Pose:
+    """The Pose of states qpos [..., nq] (addresses from the scene's `facts`)."""
+    a = facts.object_qpos_adr[0]
+    px, py, _, pyaw = facts.pusher_qpos_adr
     return Pose(obj_xy=qpos[..., a:a + 2], obj_yaw=quat_yaw(qpos[..., a + 3:a + 7]),
                 pusher_xy=jnp.stack([qpos[..., px], qpos[..., py]], axis=-1),
-                pusher_yaw=qpos[..., pyaw], finger=qpos[..., st.finger_qpos_adr])
+                pusher_yaw=qpos[..., pyaw], finger=qpos[..., facts.finger_qpos_adr])
 
 
 def yaw_period(kind: str, size: Array) -> Array:
@@ -271,8 +273,8 @@ def sample_episodes(env: Env, task: TaskConfig, key: PRNGKey, n: int) -> Episode
     frames = task.goal_frames + 1  # the goal is the state after goal_frames controls
     params = _goal_plans(ro.sample_batch(key, sim, n * c, frames), task)
     traj = ro.rollout(sim, params, frames)
-    st = env.st
-    p0, p1 = pose_of(st, traj.qpos[:, 0]), pose_of(st, traj.qpos[:, -1])
+    facts = env.facts
+    p0, p1 = pose_of(facts, traj.qpos[:, 0]), pose_of(facts, traj.qpos[:, -1])
     xy0, xy1 = (p0.pusher_xy, p1.pusher_xy) if task.name == "reach" else (p0.obj_xy, p1.obj_xy)
     moved = np.asarray(jnp.linalg.norm(xy1 - xy0, axis=-1)).reshape(n, c)
     ok = (np.asarray(traj.status) == ro.STATUS_OK).reshape(n, c)
@@ -287,44 +289,33 @@ def sample_episodes(env: Env, task: TaskConfig, key: PRNGKey, n: int) -> Episode
     footprint = _footprints(env, start, task)
     return Episode(
         index=jnp.arange(n, dtype=jnp.int32), start=start, goal_qpos=traj.qpos[:, -1],
-        goal=pose_of(st, traj.qpos[:, -1]), goal_frames=goal_frames, goal_mask_m=fr.mask_m,
+        goal=pose_of(facts, traj.qpos[:, -1]), goal_frames=goal_frames, goal_mask_m=fr.mask_m,
         goal_mask_e=fr.mask_e,
-        yaw_period=yaw_period(st.kinds[0], start.obj_size[:, 0]),
+        yaw_period=yaw_period(facts.kinds[0], start.obj_size[:, 0]),
         goal_dist=jnp.asarray(moved.reshape(-1)[pick], jnp.float32),
         goal_actions=traj.ctrl[:, :-1], footprint=footprint)
 
 
-def _object_geoms(st: ro._Static) -> tuple[int, ...]:
-    c = st.compound[0]
-    return tuple(c.geoms) if c is not None else (st.object_geoms[0],)
-
-
 def _footprints(env: Env, start: ro.TrajParams, task: TaskConfig) -> Footprint | None:
-    """Object 0's Footprint [n] at each episode's sampled size, or None unless every part is a
-    box turned about z only (the object lying as the layout draws it).
+    """Object 0's Footprint [n] at each episode's sampled size (`sim.rollout.object_geometry`),
+    or None unless every part is a box turned about z only (the object lying as the layout
+    draws it).
 
     Raises:
       ValueError: task.coverage > 0 and the object has no such footprint.
     """
-    st, mx = env.st, env.mx
-    g = np.asarray(_object_geoms(st))
+    facts, mx = env.facts, env.mx
+    g = np.asarray(facts.part_geoms(0))
     types, quat = np.asarray(mx.geom_type)[g], np.asarray(mx.geom_quat)[g]
     if not (np.all(types == _BOX) and np.all(np.abs(quat[:, 1:3]) < 1e-6)):
         if task.coverage > 0:
             raise ValueError(f"TaskConfig.coverage={task.coverage}: the coverage rule needs an "
                              f"object of box parts turned about z only; object 0 "
-                             f"({st.kinds[0]}) has geom types {types.tolist()} (6 = box)")
+                             f"({facts.kinds[0]}) has geom types {types.tolist()} (6 = box)")
         return None
-    n, c = start.obj_size.shape[0], st.compound[0]
-    pos = jnp.broadcast_to(jnp.asarray(np.asarray(mx.geom_pos)[g, :2]), (n, len(g), 2))
-    if c is None:  # one box: its sampled half sizes
-        half = start.obj_size[:, 0, None, :2]
-    elif c.scalable:  # the layout at the sampled scale s (sim.rollout._compound_geoms)
-        scale = start.obj_size[:, 0, 0, None, None]
-        pos = scale * jnp.asarray(c.pos)[None, :, :2]
-        half = scale * jnp.asarray(c.resized_size)[None, :, :2]
-    else:
-        half = jnp.broadcast_to(jnp.asarray(np.asarray(mx.geom_size)[g, :2]), (n, len(g), 2))
+    geo = jax.vmap(lambda p: ro.object_geometry(mx, facts, p))(start)
+    pos, half = geo["geom_pos"][:, g, :2], geo["geom_size"][:, g, :2]
+    n = start.obj_size.shape[0]
     yaw = 2.0 * np.arctan2(quat[:, 3], quat[:, 0])
     rot = jnp.broadcast_to(jnp.asarray(np.stack([np.cos(yaw), np.sin(yaw)], -1), jnp.float32),
                            (n, len(g), 2))
@@ -342,6 +333,21 @@ def take(episodes: Episode, idx: np.ndarray) -> Episode:
     return jax.tree.map(lambda x: x[np.asarray(idx)], episodes)
 
 
+def reset(env: Env, key: PRNGKey, task: TaskConfig, batch: int) -> tuple[EnvState, Obs, Episode]:
+    """Samples `batch` start/goal pairs of a task from `key` (`sample_episodes`) and starts
+    them (`env.reset_to`); a host function.
+
+    Returns:
+      (EnvState, Obs, Episode [batch]).
+
+    Raises:
+      TypeError, ValueError: see `sample_episodes`.
+    """
+    episodes = sample_episodes(env, task, key, batch)
+    state, obs = reset_to(env, episodes.start)
+    return state, obs, episodes
+
+
 __all__ = ["Episode", "FOOTPRINT_GRID", "Footprint", "Pose", "coverage", "errors",
-           "evaluation_set", "footprint_of", "pose_of", "quat_yaw", "sample_episodes", "success",
-           "take", "wrap_angle", "yaw_period"]
+           "evaluation_set", "footprint_of", "pose_of", "quat_yaw", "reset", "sample_episodes",
+           "success", "take", "wrap_angle", "yaw_period"]

@@ -38,7 +38,8 @@ from mujoco import mjx
 from contactjax._types import Array, PRNGKey
 from contactjax.config import SimConfig
 from contactjax.sim import controls
-from contactjax.sim.scene import REF_DZ, XY_REACH, Scene, build_scene
+from contactjax.sim.facts import SceneFacts, scene_facts
+from contactjax.sim.scene import XY_REACH, Scene, build_scene
 from contactjax.sim.shapes import primitive_inertia
 
 STATUS_OK = 0
@@ -124,138 +125,6 @@ class Trajectories(NamedTuple):
         return out
 
 
-# ---------------------------------------------------------------------------- static description
-
-
-class _Compound(NamedTuple):
-    """Hashable `shapes.CompoundBody` of one compound object (sizes at scale 1)."""
-
-    geoms: tuple[int, ...]
-    resized: tuple[int, ...]  # the part geoms whose size scales (all but meshes)
-    resized_size: tuple[tuple[float, float, float], ...]
-    pos: tuple[tuple[float, float, float], ...]
-    rbound: tuple[float, ...]
-    inertia: tuple[float, float, float]
-    rest_z: float
-    radius: float
-    scalable: bool
-
-
-def _compound_static(body) -> _Compound:
-    tup = lambda a: tuple(tuple(float(x) for x in row) for row in np.asarray(a))
-    keep = [k for k, kind in enumerate(body.kinds) if kind != "mesh"]
-    return _Compound(
-        geoms=tuple(body.geoms), resized=tuple(body.geoms[k] for k in keep),
-        resized_size=tup(body.size[keep]) if keep else (), pos=tup(body.pos),
-        rbound=tuple(float(x) for x in body.rbound),
-        inertia=tuple(float(x) for x in body.inertia), rest_z=float(body.rest_z),
-        radius=float(body.radius), scalable=bool(body.scalable))
-
-
-class _Static(NamedTuple):
-    """Hashable static facts of a scene used inside the traced rollout."""
-
-    kinds: tuple[str, ...]
-    size_ranges: tuple[tuple[float, float], ...]
-    capsule_aspect: tuple[float, ...]
-    mass_ranges: tuple[tuple[float, float], ...]
-    friction_ranges: tuple[tuple[float, float], ...]
-    xy_ranges: tuple[tuple[float, float], ...]
-    yaw_ranges: tuple[tuple[float, float], ...]
-    rest_z: tuple[float, ...]  # mesh objects: body z resting on the table
-    object_bodies: tuple[int, ...]
-    object_geoms: tuple[int, ...]
-    object_all_geoms: tuple[int, ...]  # every object geom (all parts of compound objects)
-    compound: tuple[_Compound | None, ...]
-    object_qpos_adr: tuple[int, ...]
-    object_dof_adr: tuple[int, ...]
-    inertia_perm: tuple[tuple[int, int, int], ...]  # geom-frame axis of each body inertia axis
-    mesh_inertia: tuple[tuple[float, float, float], ...]
-    mesh_invweight: tuple[tuple[float, float], ...]  # nominal body_invweight0 * nominal mass
-    pusher_qpos_adr: tuple[int, ...]
-    pusher_dof_adr: tuple[int, ...]
-    finger_qpos_adr: int
-    finger_dof_adr: int
-    finger_body: int
-    finger_geom: int
-    finger_site: int
-    finger_mass: float
-    force_adr: int
-    torque_adr: int
-    touch_adr: int
-    nq: int
-    nv: int
-    frame_skip: int
-    frame_dt: float
-    push_gain: float
-    contact_label: str
-    contact_threshold: float
-    touch_threshold: float
-    workspace_radius: float
-    control: object
-
-
-def _static(scene: Scene) -> _Static:
-    m, c = scene.model, scene.config
-    perms, mesh_inertia, mesh_iw, rest_z = [], [], [], []
-    for i in range(len(c.objects)):
-        b, g = int(scene.object_bodies[i]), int(scene.object_geoms[i])
-        # body inertial frame vs geom frame: a permutation for the symmetric primitives
-        rg, rb = np.zeros(9), np.zeros(9)
-        mujoco.mju_quat2Mat(rg, m.geom_quat[g])
-        mujoco.mju_quat2Mat(rb, m.body_iquat[b])
-        rel = rb.reshape(3, 3).T @ rg.reshape(3, 3)  # geom axes expressed in the inertial frame
-        perms.append(tuple(int(k) for k in np.abs(rel).argmax(axis=1)))
-        mass = float(m.body_mass[b])
-        mesh_inertia.append(tuple(float(x) for x in scene.object_mesh_inertia[i]))
-        mesh_iw.append(tuple(float(x) * mass for x in m.body_invweight0[b]))
-        rest_z.append(float(m.body_pos[b, 2]) - REF_DZ * i
-                      if scene.object_kinds[i] == "mesh" else 0.0)
-    jnt = lambda n: mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, n)
-    compound = tuple(None if body is None else _compound_static(body)
-                     for body in scene.object_compound)
-    return _Static(
-        kinds=tuple(scene.object_kinds),
-        size_ranges=tuple(o.size_range for o in c.objects),
-        capsule_aspect=tuple(o.capsule_aspect for o in c.objects),
-        mass_ranges=tuple(o.mass_range for o in c.objects),
-        friction_ranges=tuple(o.friction_range for o in c.objects),
-        xy_ranges=tuple(o.xy_range for o in c.objects),
-        yaw_ranges=tuple(o.yaw_range for o in c.objects),
-        rest_z=tuple(rest_z),
-        object_bodies=tuple(int(x) for x in scene.object_bodies),
-        object_geoms=tuple(int(x) for x in scene.object_geoms),
-        object_all_geoms=tuple(int(g) for g in np.flatnonzero(scene.geoms.object_index >= 0)),
-        compound=compound,
-        object_qpos_adr=tuple(int(x) for x in scene.object_qpos_adr),
-        object_dof_adr=tuple(int(x) for x in scene.object_dof_adr),
-        inertia_perm=tuple(perms),
-        mesh_inertia=tuple(mesh_inertia),
-        mesh_invweight=tuple(mesh_iw),
-        pusher_qpos_adr=tuple(int(x) for x in scene.pusher_qpos_adr),
-        pusher_dof_adr=tuple(int(m.jnt_dofadr[jnt(n)]) for n in ("x", "y", "z", "yaw")),
-        finger_qpos_adr=scene.finger_qpos_adr,
-        finger_dof_adr=int(m.jnt_dofadr[jnt("finger")]),
-        finger_body=scene.finger_body,
-        finger_geom=scene.finger_geom,
-        finger_site=scene.finger_site,
-        finger_mass=float(m.body_mass[scene.finger_body]),
-        force_adr=scene.force_adr,
-        torque_adr=scene.torque_adr,
-        touch_adr=scene.touch_adr,
-        nq=m.nq,
-        nv=m.nv,
-        frame_skip=c.frame_skip,
-        frame_dt=c.frame_dt,
-        push_gain=c.control.push_gain,
-        contact_label=c.contact_label,
-        contact_threshold=c.contact_threshold,
-        touch_threshold=c.touch_threshold,
-        workspace_radius=c.workspace_radius,
-        control=c.control,
-    )
-
-
 # ---------------------------------------------------------------------------- randomization
 
 
@@ -325,12 +194,12 @@ def sample_params(key: PRNGKey, scene: Scene, n_frames: int) -> TrajParams:
     Returns:
       TrajParams of one trajectory.
     """
-    st = _static(scene)
+    st = scene_facts(scene)
     return _sample_params(key, st, jnp.asarray(scene.model.qpos0, jnp.float32),
                           jnp.asarray(scene.model.geom_size, jnp.float32), n_frames)
 
 
-def _sample_params(key, st: _Static, qpos_ref, geom_size_ref, n_frames) -> TrajParams:
+def _sample_params(key, st: SceneFacts, qpos_ref, geom_size_ref, n_frames) -> TrajParams:
     n_obj = len(st.kinds)
     keys = jax.random.split(key, 4 + n_obj)
     k_plan, k_ring, k_angle, k_pose = keys[:4]
@@ -392,7 +261,7 @@ def _sample_params(key, st: _Static, qpos_ref, geom_size_ref, n_frames) -> TrajP
     )
 
 
-def _invweights(st: _Static, i: int, mass: Array, inertia: Array) -> tuple[Array, Array]:
+def _invweights(st: SceneFacts, i: int, mass: Array, inertia: Array) -> tuple[Array, Array]:
     """(translational, rotational) inverse weights of free object i, as mj_setConst computes them.
 
     A free body whose centre of mass is its frame origin has a block-diagonal mass matrix
@@ -405,7 +274,7 @@ def _invweights(st: _Static, i: int, mass: Array, inertia: Array) -> tuple[Array
     return 1.0 / mass, jnp.mean(1.0 / inertia)
 
 
-def _compound_geoms(mx: mjx.Model, st: _Static, p: TrajParams) -> dict:
+def _compound_geoms(mx: mjx.Model, st: SceneFacts, p: TrajParams) -> dict:
     """geom_size / geom_pos / geom_rbound / geom_friction of mx with every compound object's
     parts at its scale s = obj_size[i, 0] (parts of fixed scale keep their nominal geometry)."""
     size, pos, rbound, friction = mx.geom_size, mx.geom_pos, mx.geom_rbound, mx.geom_friction
@@ -423,17 +292,40 @@ def _compound_geoms(mx: mjx.Model, st: _Static, p: TrajParams) -> dict:
     return dict(geom_size=size, geom_pos=pos, geom_rbound=rbound, geom_friction=friction)
 
 
-def model_for(mx: mjx.Model, st: _Static, p: TrajParams) -> mjx.Model:
-    """The MJX model of one trajectory: the object fields of `mx` replaced by `p`'s values."""
-    b = np.asarray(st.object_bodies)
-    if any(c is not None for c in st.compound):
-        mx = mx.replace(**_compound_geoms(mx, st, p))
+def object_geometry(mx: mjx.Model, st: SceneFacts, p: TrajParams) -> dict[str, Array]:
+    """The geoms of one trajectory's draw: what `model_for` writes into its MJX model.
+
+    A single-geom object's geom has size obj_size[i]; a compound object's parts are its
+    `CompoundLayout` at scale s = obj_size[i, 0] (a layout with a mesh part keeps its nominal
+    geometry); every object geom gets friction obj_friction[i]. Object i's geoms are
+    `st.part_geoms(i)`, posed in its body frame by geom_pos and mx.geom_quat (which no draw
+    changes). Works on one trajectory (`jax.vmap` it over a batch).
+
+    Returns:
+      {"geom_size": [ngeom, 3], "geom_pos": [ngeom, 3], "geom_rbound": [ngeom],
+       "geom_friction": [ngeom, 3]}: mx's arrays with the object geoms replaced.
+    """
+    out = _compound_geoms(mx, st, p)
     # single-geom objects: one geom each, sized by obj_size
     single = [i for i, c in enumerate(st.compound) if c is None]
     g = np.asarray([st.object_geoms[i] for i in single], np.int64)
-    rbound_nominal = mx.geom_rbound[g]
+    rbound_nominal = out["geom_rbound"][g]
     rbound = jnp.stack([_rbound(st.kinds[i], p.obj_size[i], rbound_nominal[k])
                         for k, i in enumerate(single)]) if single else rbound_nominal
+    idx = np.asarray(single, np.int64)
+    every = len(single) == len(st.kinds)
+    single_size = p.obj_size if every else p.obj_size[idx]
+    single_fr = p.obj_friction if every else p.obj_friction[idx]
+    out["geom_size"] = out["geom_size"].at[g].set(single_size)
+    out["geom_rbound"] = out["geom_rbound"].at[g].set(rbound)
+    out["geom_friction"] = out["geom_friction"].at[g, 0].set(single_fr)
+    return out
+
+
+def model_for(mx: mjx.Model, st: SceneFacts, p: TrajParams) -> mjx.Model:
+    """The MJX model of one trajectory: the object fields of `mx` replaced by `p`'s values
+    (masses, inertias, inverse weights, and the geoms of `object_geometry`)."""
+    b = np.asarray(st.object_bodies)
     iw = [_invweights(st, i, p.obj_mass[i], p.obj_inertia[i]) for i in range(len(st.kinds))]
     body_iw = jnp.stack([jnp.stack([t, r]) for t, r in iw])
     dof_iw = mx.dof_invweight0
@@ -443,18 +335,13 @@ def model_for(mx: mjx.Model, st: _Static, p: TrajParams) -> mjx.Model:
     body_mass = mx.body_mass.at[b].set(p.obj_mass)
     subtree = mx.body_subtreemass.at[b].set(p.obj_mass)
     subtree = subtree.at[0].set(jnp.sum(body_mass))
-    idx = np.asarray(single, np.int64)
-    single_size = p.obj_size if len(single) == len(b) else p.obj_size[idx]
-    single_fr = p.obj_friction if len(single) == len(b) else p.obj_friction[idx]
     return mx.replace(
         body_mass=body_mass,
         body_subtreemass=subtree,
         body_inertia=mx.body_inertia.at[b].set(p.obj_inertia),
         body_invweight0=mx.body_invweight0.at[b].set(body_iw),
         dof_invweight0=dof_iw,
-        geom_size=mx.geom_size.at[g].set(single_size),
-        geom_rbound=mx.geom_rbound.at[g].set(rbound),
-        geom_friction=mx.geom_friction.at[g, 0].set(single_fr),
+        **object_geometry(mx, st, p),
     )
 
 
@@ -545,7 +432,7 @@ def frame_kinematics(m_i: mjx.Model, d: mjx.Data, root_ids: np.ndarray) -> dict:
                 geom_xpos=d.geom_xpos, geom_xmat=d.geom_xmat)
 
 
-def _record(st: _Static, root_ids: np.ndarray, d_pre, d_fwd, u) -> dict:
+def _record(st: SceneFacts, root_ids: np.ndarray, d_pre, d_fwd, u) -> dict:
     """Frame fields from the pre-step state `d_pre` and the forward pass `d_fwd` at that state."""
     c0 = d_fwd.subtree_com[root_ids]  # [nbody, 3] reference point of cvel / cacc
     lin_vel, w = body_velocities(d_fwd, root_ids)
@@ -580,13 +467,13 @@ def _record(st: _Static, root_ids: np.ndarray, d_pre, d_fwd, u) -> dict:
     )
 
 
-def init_data(mx: mjx.Model, st: _Static, p: TrajParams) -> tuple[mjx.Model, mjx.Data]:
+def init_data(mx: mjx.Model, st: SceneFacts, p: TrajParams) -> tuple[mjx.Model, mjx.Data]:
     """(m_i, d): one trajectory's MJX model and its data at p.qpos0, p.qvel0 (nothing computed)."""
     m_i = model_for(mx, st, p)
     return m_i, mjx.make_data(m_i).replace(qpos=p.qpos0, qvel=p.qvel0)
 
 
-def step_frame(m_i: mjx.Model, st: _Static, root_ids: np.ndarray, d: mjx.Data, u: Array, *,
+def step_frame(m_i: mjx.Model, st: SceneFacts, root_ids: np.ndarray, d: mjx.Data, u: Array, *,
                record: bool = True) -> tuple[mjx.Data, dict | None]:
     """One frame interval: `frame_skip` MJX steps with the control u held (the only place
     where the simulator advances a frame; `rollout`, the control env and its oracle use it).
@@ -620,7 +507,7 @@ def step_frame(m_i: mjx.Model, st: _Static, root_ids: np.ndarray, d: mjx.Data, u
     return jax.lax.fori_loop(0, st.frame_skip, substep, (d, rec0))
 
 
-def status_flags(st: _Static, qpos: Array, qvel: Array) -> Array:
+def status_flags(st: SceneFacts, qpos: Array, qvel: Array) -> Array:
     """[] int32 STATUS_* bits of states qpos [..., nq], qvel [..., nv] (reduced over all axes)."""
     finite = jnp.all(jnp.isfinite(qpos)) & jnp.all(jnp.isfinite(qvel))
     blowup = jnp.any(jnp.abs(qvel) > BLOWUP_QVEL)
@@ -631,7 +518,7 @@ def status_flags(st: _Static, qpos: Array, qvel: Array) -> Array:
             | jnp.where(off, STATUS_OFF_TABLE, 0)).astype(jnp.int32)
 
 
-def _rollout_one(mx: mjx.Model, p: TrajParams, st: _Static, root_ids: np.ndarray,
+def _rollout_one(mx: mjx.Model, p: TrajParams, st: SceneFacts, root_ids: np.ndarray,
                  n_frames: int) -> dict:
     """One trajectory: scan over frames, frame_skip physics steps per frame."""
     m_i, d = init_data(mx, st, p)
@@ -666,7 +553,7 @@ def _programs(config, n_frames: int):
 
 def _build_programs(config, n_frames: int):
     scene = build_scene(config)
-    st = _static(scene)
+    st = scene_facts(scene)
     root_ids = np.asarray(scene.model.body_rootid)
     qpos_ref = jnp.asarray(scene.model.qpos0, jnp.float32)
     size_ref = jnp.asarray(scene.model.geom_size, jnp.float32)

@@ -57,10 +57,10 @@ def test_goals_are_reachable_by_construction(env, push_task, push_episodes, step
     last frame), and the goal is not met at the start."""
     ep = push_episodes
     state, _ = envlib.reset_to(env, ep.start)
-    start_err = tasks.errors(tasks.pose_of(env.st, state.data.qpos), ep.goal, ep.yaw_period)
+    start_err = tasks.errors(tasks.pose_of(env.facts, state.data.qpos), ep.goal, ep.yaw_period)
     for t in range(push_task.goal_frames):
         state, _ = step_jit(env, state, ep.goal_actions[:, t])
-    err = tasks.errors(tasks.pose_of(env.st, state.data.qpos), ep.goal, ep.yaw_period)
+    err = tasks.errors(tasks.pose_of(env.facts, state.data.qpos), ep.goal, ep.yaw_period)
     assert np.all(np.asarray(err["pos_m"]) < 1e-3), err["pos_m"]
     assert np.all(np.asarray(tasks.success(push_task, err)))
     np.testing.assert_allclose(start_err["pos_m"], ep.goal_dist, rtol=1e-5)
@@ -75,7 +75,7 @@ def test_goals_are_reachable_by_construction(env, push_task, push_episodes, step
 
 def test_reset_from_a_key_samples_the_tasks_episodes(env, push_task, push_episodes):
     """reset(env, key, task, B) = the episodes sample_episodes draws from that key, started."""
-    state, obs, eps = envlib.reset(env, jax.random.key(push_task.seed), push_task, 3)
+    state, obs, eps = tasks.reset(env, jax.random.key(push_task.seed), push_task, 3)
     jax.tree.map(np.testing.assert_array_equal, eps, push_episodes)
     np.testing.assert_array_equal(state.data.qpos, push_episodes.start.qpos0)
     assert obs.frames.shape == (3, 3, 16, 16, 4) and not np.asarray(obs.contact).any()

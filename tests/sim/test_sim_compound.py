@@ -12,6 +12,7 @@ from mujoco import mjx
 from contactjax.config import SHAPES, ObjectConfig, SimConfig
 from contactjax.sim import rollout as ro
 from contactjax.sim import shapes
+from contactjax.sim.facts import scene_facts
 from contactjax.sim.scene import build_scene
 
 N, T = 16, 40
@@ -100,7 +101,7 @@ def test_scale_keeps_the_layout_and_inertia_matches_mujoco(traj, params, scene, 
 
 def test_invweights_and_geoms_match_setconst(params, scene):
     """model_for (MJX, per trajectory) against mj_setConst on the C model of the same draw."""
-    st = ro._static(scene)
+    st = scene_facts(scene)
     mx = mjx.put_model(scene.model)
     body = scene.object_compound[0]
     for i in (0, 3):

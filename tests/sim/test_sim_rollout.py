@@ -11,6 +11,7 @@ from mujoco import mjx
 
 from contactjax.config import SimConfig
 from contactjax.sim import rollout as ro
+from contactjax.sim.facts import scene_facts
 from contactjax.sim.scene import FINGER_LENGTH, FINGER_MASS, FINGER_RADIUS
 
 
@@ -298,7 +299,7 @@ def test_batched_equals_one_by_one(traj, params, cfg, row):
 
 def test_model_for_invweights_match_setconst(params, scene):
     """Per-trajectory body/dof inverse weights equal mj_setConst on the C model."""
-    st = ro._static(scene)
+    st = scene_facts(scene)
     mx = mjx.put_model(scene.model)
     for i in (0, 3):
         p = jax.tree.map(lambda x, i=i: x[i], params)

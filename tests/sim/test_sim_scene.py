@@ -10,6 +10,7 @@ from mujoco import mjx
 
 from contactjax.config import DecompositionConfig, ObjectConfig, SimConfig
 from contactjax.sim import rollout as ro
+from contactjax.sim.facts import scene_facts
 from contactjax.sim.scene import Role, build_scene, look_at_xyaxes
 
 
@@ -109,7 +110,7 @@ def test_randomized_inertia_matches_mujoco_compiler(kind, size):
     cfg = SimConfig(objects=(ObjectConfig(kind=kind, size_range=(size, size),
                                           mass_range=(0.2, 0.2)),))
     scene = build_scene(cfg)
-    st = ro._static(scene)
+    st = scene_facts(scene)
     b, g = scene.object_bodies[0], scene.object_geoms[0]
     geom_i = ro._geom_inertia(kind, np.asarray(scene.model.geom_size[g]), 0.2, None)
     ours = np.asarray(geom_i)[list(st.inertia_perm[0])]
