@@ -6,11 +6,12 @@
     contactjax run      [CONFIG OPTIONS] [--out DIR]      (the main job)
     contactjax evaluate RUN_DIR [RUN_DIR ...] [--out DIR]
     contactjax label    RECORDING --out DIR | --from-dataset DIR --out DIR [--noise kinect]
-    contactjax control  (--run RUN_DIR | --model oracle|none|random) [--task push] [--planner cem]
-                        [--preset quick|paper] [--out DIR]
+    contactjax control  [CONFIG OPTIONS] (--run RUN_DIR | --model oracle|none|random)
+                        [--task push] [--planner cem] [--out DIR]
     contactjax bench    [--only sim,render,...] [--out FILE] [--size small|full]
 
-CONFIG OPTIONS, the same for every command that reads a Config (one shared parser):
+CONFIG OPTIONS, the same for every command that reads a Config (one shared parser; control's
+--preset also sizes its episodes and planners):
     --preset quick|paper    a preset (default quick)
     --config FILE           a Config JSON file instead of the preset (`Config.save` writes one)
     --set PATH=VALUE        set one config field afterwards, repeatable
@@ -126,7 +127,8 @@ def build_parser() -> argparse.ArgumentParser:
     add_label_arguments(sub.add_parser(
         "label", help="perception labels of an RGB-D recording, or relabel a simulated dataset"))
     add_control_arguments(sub.add_parser(
-        "control", help="closed-loop control episodes: planners on learned models, the oracle"))
+        "control", parents=[cfg],
+        help="closed-loop control episodes: planners on learned models, the oracle"))
     b = sub.add_parser("bench", help="run the benchmarks (benchmarks/bench_*.py)")
     b.add_argument("--only", default=None,
                    help="comma-separated benchmark names, e.g. sim,render (default: all)")

@@ -1,9 +1,10 @@
 """`contactjax control`: closed-loop control episodes, their results and report.
 
     contactjax control (--run RUN_DIR ... | --model oracle|none|random ...) [--task push,...]
-        [--planner cem,mppi,...] [--episodes N] [--seed S] [--out DIR] [--preset quick|paper]
-        [--batch B] [--gifs G] [--horizon T] [--action-repeat R] [--samples N] [--elites K]
-        [--iterations I] [--grad-iterations G] [--time-limit FRAMES] [--goal-frames FRAMES]
+        [--planner cem,mppi,...] [--episodes N] [--seed S] [--out DIR]
+        [--preset quick|paper] [--config FILE] [--set PATH=VALUE] [--batch B] [--gifs G]
+        [--horizon T] [--action-repeat R] [--samples N] [--elites K] [--iterations I]
+        [--grad-iterations G] [--time-limit FRAMES] [--goal-frames FRAMES]
         [--checkpoint latest|best] [--no-progress]
 
 Every model x planner x task setup runs the task's seeded evaluation set (TaskConfig) and
@@ -19,8 +20,12 @@ settings is an error). A learned model is anything `contactjax.load(RUN)` loads;
 config.json gives the environment (sim, render, K). `--model` adds the non-learned
 controllers: oracle (the sampling planners with MJX as the model: MJX's solver has no
 reverse-mode gradient, so it skips grad and cem_grad), none (hold still), random. They use
-the first run's environment, or --preset's when no run is given, so all setups of one call
-face the same episodes.
+the first run's environment, or --preset's (or --config's, with --set) when no run is given,
+so all setups of one call face the same episodes.
+
+--preset (default quick, as for every command) also sizes the run: `CONTROL_PRESETS` holds, for
+each of `config.PRESETS`' names, the episodes, time limit, batch, GIFs and planner it gives;
+each flag (--episodes, --horizon, ...) overrides one of them.
 """
 
 from __future__ import annotations
@@ -29,6 +34,7 @@ import argparse
 import dataclasses
 import json
 import sys
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -38,17 +44,7 @@ from tqdm.auto import tqdm
 
 from contactjax._args import positive_int, seed_int
 from contactjax._files import atomic_write_text
-from contactjax.config import (
-    PLANNERS,
-    PRESETS,
-    TASKS,
-    Config,
-    PlannerConfig,
-    TaskConfig,
-    preset,
-    to_dict,
-    with_overrides,
-)
+from contactjax.config import PLANNERS, TASKS, Config, PlannerConfig, TaskConfig, resolve, to_dict
 from contactjax.control import closed_loop, report, tasks
 from contactjax.control import env as envlib
 from contactjax.control.closed_loop import GRADIENT_PLANNERS
@@ -56,10 +52,55 @@ from contactjax.model import api
 from contactjax.model.model import ModelSpec
 
 BASELINES = {"oracle": "oracle", "none": "hold", "random": "random"}
-# --preset quick: a few short episodes with small planners, minutes on a 2-core CPU
-QUICK = dict(episodes=4, batch=4, gifs=1, time_limit=60,
-             planner=dict(horizon=4, action_repeat=3, samples=32, elites=4, iterations=3,
-                          grad_iterations=5))
+
+
+@dataclasses.dataclass(frozen=True)
+class ControlPreset:
+    """What `--preset NAME` gives `contactjax control` besides the environment's Config.
+
+    Fields:
+      episodes, time_limit_frames: the TaskConfig fields of every task's evaluation set.
+      batch: episodes run together; gifs: episodes per setup written as GIFs.
+      planner: the PlannerConfig (its kind is set per setup).
+    """
+
+    episodes: int
+    time_limit_frames: int
+    batch: int
+    gifs: int
+    planner: PlannerConfig
+
+
+# One entry per `config.PRESETS` name (tests/control/test_control_cli.py checks it), so that
+# --preset picks the environment (config.preset) and these sizes together.
+CONTROL_PRESETS = {
+    # a few short episodes with small planners, minutes on a 2-core CPU
+    "quick": ControlPreset(episodes=4, time_limit_frames=60, batch=4, gifs=1,
+                           planner=PlannerConfig(horizon=4, action_repeat=3, samples=32,
+                                                 elites=4, iterations=3, grad_iterations=5)),
+    # TaskConfig's and PlannerConfig's own defaults
+    "paper": ControlPreset(episodes=TaskConfig().episodes,
+                           time_limit_frames=TaskConfig().time_limit_frames, batch=16, gifs=2,
+                           planner=PlannerConfig()),
+}
+
+
+@dataclasses.dataclass(frozen=True)
+class RunSettings:
+    """How every setup of one `contactjax control` call runs.
+
+    Fields:
+      out: the output directory.
+      seed: the planners' noise seed (the evaluation sets' is TaskConfig.seed).
+      planner: the PlannerConfig (its kind is set per setup).
+      batch: episodes run together; gifs: episodes per setup written as GIFs (the first ones).
+    """
+
+    out: Path
+    seed: int
+    planner: PlannerConfig
+    batch: int
+    gifs: int
 
 
 def _choices(allowed: tuple[str, ...], what: str):
@@ -75,7 +116,8 @@ def _choices(allowed: tuple[str, ...], what: str):
 
 
 def add_control_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
-    """Adds the arguments of `contactjax control` to `parser` (a sub-parser); returns it."""
+    """Adds the arguments of `contactjax control` to `parser` (a sub-parser whose parents give
+    the shared --preset, --config and --set: `cli.config_options`); returns it."""
     parser.add_argument("--run", action="append", default=[], type=str, metavar="RUN",
                         help="a trained model (a run directory, or a name contactjax.load "
                              "knows); repeatable")
@@ -87,20 +129,19 @@ def add_control_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentP
     parser.add_argument("--planner", type=_choices(PLANNERS, "planner(s)"), default=("cem",),
                         help=f"comma-separated planners from {','.join(PLANNERS)} (default cem)")
     parser.add_argument("--episodes", type=positive_int, default=None,
-                        help="episodes of each evaluation set (default 100; quick: 4)")
+                        help="episodes of each evaluation set (default: --preset's; quick 4, "
+                             "paper 100)")
     parser.add_argument("--seed", type=seed_int, default=0,
                         help="seed of the evaluation sets and the planners' noise")
     parser.add_argument("--out", type=Path, default=Path("runs/control"),
                         help="output directory (default runs/control)")
-    parser.add_argument("--preset", choices=sorted(PRESETS), default="paper",
-                        help="quick: a few short episodes, small planners; also the "
-                             "environment when no --run is given (default paper)")
     parser.add_argument("--checkpoint", choices=("latest", "best"), default="latest",
                         help="which checkpoint of each run to load")
     parser.add_argument("--batch", type=positive_int, default=None,
-                        help="episodes run together (default 16; quick: 4)")
+                        help="episodes run together (default: --preset's; quick 4, paper 16)")
     parser.add_argument("--gifs", type=int, default=None,
-                        help="episodes per setup written as GIFs (default 2; quick: 1)")
+                        help="episodes per setup written as GIFs (default: --preset's; quick 1, "
+                             "paper 2)")
     for name, what in (("horizon", "planned actions"), ("action-repeat", "frames per action"),
                        ("samples", "CEM/MPPI samples"), ("elites", "CEM/MPPI elites"),
                        ("iterations", "CEM/MPPI iterations"),
@@ -109,16 +150,12 @@ def add_control_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentP
                        ("goal-frames", "frames of the push (or random controls) that makes "
                                        "each goal")):
         parser.add_argument(f"--{name}", type=positive_int, default=None,
-                            help=f"{what} (default: PlannerConfig's / TaskConfig's)")
+                            help=f"{what} (default: --preset's)")
     parser.add_argument("--coverage", type=float, default=None, metavar="SHARE",
                         help="push_pose: success when the object covers this share of the goal "
                              "footprint's area (Push-T's rule: 0.95; objects of upright boxes, "
                              "e.g. --set sim.objects.0.kind=compound --set "
                              "sim.objects.0.shape=T)")
-    parser.add_argument("--set", dest="overrides", action="append", default=[],
-                        metavar="PATH=VALUE",
-                        help="set a field of --preset's Config, the environment of --model "
-                             "without --run (repeatable)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     return parser
 
@@ -139,31 +176,29 @@ class Setup:
     task: Any
 
 
-def _settings(args: argparse.Namespace) -> tuple[Any, Any, int, int]:
-    """(PlannerConfig without kind, the task overrides, batch, gifs) of the arguments."""
-    quick = args.preset == "quick"
-    pl = dict(QUICK["planner"]) if quick else {}
-    for field, value in (("horizon", args.horizon), ("action_repeat", args.action_repeat),
-                         ("samples", args.samples), ("elites", args.elites),
-                         ("iterations", args.iterations),
-                         ("grad_iterations", args.grad_iterations)):
-        if value is not None:
-            pl[field] = value
-    planner = PlannerConfig(**pl)
-    task = {"seed": args.seed}
-    if args.episodes is not None or quick:
-        task["episodes"] = args.episodes or QUICK["episodes"]
-    if args.time_limit is not None or quick:
-        task["time_limit_frames"] = args.time_limit or QUICK["time_limit"]
+def _settings(args: argparse.Namespace) -> tuple[RunSettings, dict[str, Any]]:
+    """(the RunSettings, the TaskConfig fields every task gets) of the arguments: --preset's
+    CONTROL_PRESETS entry, each flag given replacing one of its values."""
+    base = CONTROL_PRESETS[args.preset]
+    flags = {"horizon": args.horizon, "action_repeat": args.action_repeat,
+             "samples": args.samples, "elites": args.elites, "iterations": args.iterations,
+             "grad_iterations": args.grad_iterations}
+    planner = dataclasses.replace(base.planner,
+                                  **{k: v for k, v in flags.items() if v is not None})
+    task = {"seed": args.seed,
+            "episodes": args.episodes if args.episodes is not None else base.episodes,
+            "time_limit_frames": (args.time_limit if args.time_limit is not None
+                                  else base.time_limit_frames)}
     if args.goal_frames is not None:
         task["goal_frames"] = args.goal_frames
     if args.coverage is not None:
         task["coverage"] = args.coverage
-    batch = args.batch or (QUICK["batch"] if quick else 16)
-    gifs = args.gifs if args.gifs is not None else (QUICK["gifs"] if quick else 2)
+    gifs = args.gifs if args.gifs is not None else base.gifs
     if gifs < 0:
         raise ValueError(f"--gifs: expected an integer >= 0, got {gifs}")
-    return planner, task, batch, gifs
+    run = RunSettings(out=args.out, seed=args.seed, planner=planner,
+                      batch=args.batch if args.batch is not None else base.batch, gifs=gifs)
+    return run, task
 
 
 def _load_learned(run: str, which: str) -> tuple[Any, Any, str]:
@@ -192,18 +227,21 @@ def _env_config(configs: list[Any], fallback: Any) -> Any:
     return first
 
 
-def _setups(args, learned: list[tuple[Any, Any, str]], task_over: dict) -> list[Setup]:
+def _setups(task_names: Sequence[str], planners: Sequence[str], baselines: Sequence[str],
+            learned: list[tuple[Any, Any, str]], task_over: dict) -> list[Setup]:
+    """Every (model, planner, task) of the arguments: each learned model with each planner,
+    then each --model baseline (the oracle with the sampling planners only)."""
     out = []
-    for t in args.task:
+    for t in task_names:
         task = TaskConfig(name=t, **task_over)
         for model, _, name in learned:
-            for p in args.planner:
+            for p in planners:
                 out.append(Setup(f"{name}__{p}__{t}", name, model.spec.model.kind, "latent", p,
                                  task))
-        for m in args.model:
+        for m in baselines:
             kind = BASELINES[m]
             # MJX has no reverse-mode gradient: the oracle runs the sampling planners only
-            mine = tuple(p for p in args.planner if p not in GRADIENT_PLANNERS)
+            mine = tuple(p for p in planners if p not in GRADIENT_PLANNERS)
             for p in (mine if kind == "oracle" else ("-",)):
                 out.append(Setup(f"{m}__{p if p != '-' else 'none'}__{t}", m, kind, kind, p,
                                  task))
@@ -236,32 +274,31 @@ def _check_setup_file(d: Path, record: dict) -> None:
         atomic_write_text(f, json.dumps(record, indent=2))
 
 
-def _run_setup(setup: Setup, env: Any, episodes: Any, model: Any, args, planner: Any,
-               batch: int, gifs: int, bar: Any) -> None:
+def _run_setup(setup: Setup, env: Any, episodes: Any, model: Any, run: RunSettings,
+               bar: Any) -> None:
     """Runs the missing episodes of one setup, batch by batch, writing each when done."""
-
-
     ctrl = closed_loop.Controller(
         kind=setup.kind, task=setup.task,
-        planner=planner if setup.planner == "-" else
-        dataclasses.replace(planner, kind=setup.planner))
-    d = args.out / "episodes" / setup.name
+        planner=run.planner if setup.planner == "-" else
+        dataclasses.replace(run.planner, kind=setup.planner))
+    d = run.out / "episodes" / setup.name
     _check_setup_file(d, _setup_record(setup, ctrl, env.config))
     todo = [i for i in range(setup.task.episodes) if not (d / f"ep_{i:05d}.json").is_file()]
     bar.update(setup.task.episodes - len(todo))
     timings = _read_json(d / "batches.json", [])
-    for start in range(0, len(todo), batch):
-        idx = np.asarray(todo[start:start + batch])
+    for start in range(0, len(todo), run.batch):
+        idx = np.asarray(todo[start:start + run.batch])
         eps = tasks.take(episodes, idx)
+        n_gifs = int(np.sum(idx < run.gifs))
         out = closed_loop.run_episodes(
-            env, ctrl, eps, jax.random.fold_in(jax.random.key(args.seed), 1), model=model,
-            video=int(np.sum(idx < gifs)),
+            env, ctrl, eps, jax.random.fold_in(jax.random.key(run.seed), 1), model=model,
+            video=n_gifs,
             on_step=lambda r: bar.set_postfix_str(f"{setup.name} step {r}/{ctrl.n_replans}"))
         fps = 1.0 / (ctrl.planner.frames_per_replan * env.frame_dt)
-        for j, i in enumerate(idx[:int(np.sum(idx < gifs))]):
+        for j, i in enumerate(idx[:n_gifs]):
             frames = report.episode_frames(out.video, j, np.asarray(eps.goal_mask_m[j]),
                                            np.asarray(eps.goal_mask_e[j]), setup.task.name)
-            report.write_gif(args.out / "gifs" / setup.name / f"ep_{i:05d}.gif", frames,
+            report.write_gif(run.out / "gifs" / setup.name / f"ep_{i:05d}.gif", frames,
                              fps=fps, scale=max(1, 128 // env.config.render.width))
         for rec in out.records:
             atomic_write_text(d / f"ep_{rec['index']:05d}.json", json.dumps(rec))
@@ -295,17 +332,17 @@ def control_command(args: argparse.Namespace) -> int:
     """Runs `contactjax control`; returns 0 (ValueError for bad arguments: the CLI prints it)."""
     if not args.run and not args.model:
         raise ValueError("give --run RUN (a trained model) and/or --model oracle|none|random")
-    planner, task_over, batch, gifs = _settings(args)
-    if args.overrides and args.run:
-        raise ValueError("--set changes the environment of --model only; with --run the "
-                         "environment is the run's (its config.json)")
-    fallback = with_overrides(preset(args.preset), args.overrides)
+    run, task_over = _settings(args)
+    if (args.overrides or args.config is not None) and args.run:
+        raise ValueError("--set and --config change the environment of --model only; with "
+                         "--run the environment is the run's (its config.json)")
+    fallback = resolve(args.preset, args.config, args.overrides)
     learned = [_load_learned(r, args.checkpoint) for r in args.run]
     names = [n for _, _, n in learned]
     if len(set(names)) != len(names):
         raise ValueError(f"--run: two runs share a name {names}; give distinct directories")
     env_config = _env_config([c for _, c, _ in learned], fallback)
-    setups = _setups(args, learned, task_over)
+    setups = _setups(args.task, args.planner, args.model, learned, task_over)
     if not setups:
         raise ValueError(f"--planner {','.join(args.planner)}: the oracle runs the sampling "
                          "planners only (cem, mppi): nothing to run")
@@ -319,7 +356,7 @@ def control_command(args: argparse.Namespace) -> int:
             bar.set_postfix_str(f"goals for {s.task.name}")
             sets[s.task] = tasks.evaluation_set(env, s.task)
         bar.set_postfix_str(s.name)
-        _run_setup(s, env, sets[s.task], models.get(s.model), args, planner, batch, gifs, bar)
+        _run_setup(s, env, sets[s.task], models.get(s.model), run, bar)
     bar.close()
     summaries = collect(args.out)
     path = report.write_report(args.out, summaries, notes=[
@@ -334,4 +371,5 @@ def control_command(args: argparse.Namespace) -> int:
     return 0
 
 
-__all__ = ["add_control_arguments", "collect", "control_command"]
+__all__ = ["CONTROL_PRESETS", "ControlPreset", "RunSettings", "add_control_arguments", "collect",
+           "control_command"]

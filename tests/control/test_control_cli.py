@@ -8,7 +8,8 @@ import pytest
 
 import contactjax as cj
 from contactjax import cli
-from contactjax.config import ModelConfig
+from contactjax.config import PRESETS, ModelConfig, PlannerConfig, TaskConfig
+from contactjax.control import commands
 
 
 @pytest.fixture(scope="module")
@@ -83,7 +84,10 @@ def test_control_resumes_and_refuses_other_settings(controlled, run_dir, capsys)
     (["control", "--model", "none", "--episodes", "0"], "expected a positive integer"),
     (["control", "--model", "oracle", "--planner", "grad"], "sampling planners only"),
     (["control", "--model", "none", "--coverage", "0.9"], "expected 0 unless name='push_pose'"),
-    (["control", "--run", "x", "--set", "sim.yaw_torque=0.5"], "--set changes the environment"),
+    (["control", "--run", "x", "--set", "sim.yaw_torque=0.5"], "--set and --config change"),
+    (["control", "--run", "x", "--config", "c.json"], "--set and --config change"),
+    (["control", "--model", "none", "--config", "/nonexistent.json"], "--config: no such file"),
+    (["control", "--model", "none", "--set", "sim.nope=1"], "--set:"),
 ])
 def test_bad_control_arguments_give_one_line_errors(capsys, argv, match):
     rc = cli.main(argv)
@@ -91,3 +95,24 @@ def test_bad_control_arguments_give_one_line_errors(capsys, argv, match):
     assert rc == cli.EXIT_USAGE
     assert err.startswith("contactjax: error:") and "\n" not in err, err
     assert match in err
+
+
+def _settings(*argv):
+    return commands._settings(cli.build_parser().parse_args(["control", "--model", "none",
+                                                              *argv]))
+
+
+def test_control_presets_are_the_config_presets_and_default_to_quick():
+    assert set(commands.CONTROL_PRESETS) == set(PRESETS)
+    run, task = _settings()  # --preset defaults to quick, as for every command
+    quick = commands.CONTROL_PRESETS["quick"]
+    assert (run.batch, run.gifs, run.planner) == (quick.batch, quick.gifs, quick.planner)
+    assert TaskConfig(**task) == TaskConfig(episodes=4, time_limit_frames=60)
+    run, task = _settings("--preset", "paper")
+    assert run.planner == PlannerConfig() and (run.batch, run.gifs) == (16, 2)
+    assert TaskConfig(**task) == TaskConfig()  # TaskConfig's own defaults
+    # each flag replaces one value of the preset's
+    run, task = _settings("--samples", "64", "--episodes", "7", "--batch", "3", "--gifs", "0")
+    assert run.planner == PlannerConfig(horizon=4, action_repeat=3, samples=64, elites=4,
+                                        iterations=3, grad_iterations=5)
+    assert (task["episodes"], task["time_limit_frames"], run.batch, run.gifs) == (7, 60, 3, 0)
