@@ -323,6 +323,19 @@ def _records(ctrl: Controller, env: Env, episodes: tasks.Episode, tracker: Track
     return out
 
 
+def _checked_model(ctrl: Controller, env: Env, model: api.Model | None) -> api.Model | None:
+    """The model a latent controller plans with (checked against the env), else None."""
+    if ctrl.kind != "latent":
+        return None
+    if not isinstance(model, api.Model):
+        raise ValueError("model: a latent controller needs a contactjax.Model, got "
+                         f"{type(model).__name__}")
+    if tuple(model.frame_shape) != env.frame_shape:
+        raise ValueError(f"model: its frames are {tuple(model.frame_shape)} (K, H, W, C) "
+                         f"but the environment renders {env.frame_shape}")
+    return model
+
+
 def run_episodes(env: Env, ctrl: Controller, episodes: tasks.Episode, key: PRNGKey, *,
                  model: api.Model | None = None, video: int = 0,
                  on_step: Callable[[int], None] | None = None,
@@ -347,15 +360,7 @@ def run_episodes(env: Env, ctrl: Controller, episodes: tasks.Episode, key: PRNGK
       ValueError: a latent controller without a model, or a model whose frames do not match
         the environment's.
     """
-    if ctrl.kind == "latent":
-        if not isinstance(model, api.Model):
-            raise ValueError("model: a latent controller needs a contactjax.Model, got "
-                             f"{type(model).__name__}")
-        if tuple(model.frame_shape) != env.frame_shape:
-            raise ValueError(f"model: its frames are {tuple(model.frame_shape)} (K, H, W, C) "
-                             f"but the environment renders {env.frame_shape}")
-    else:
-        model = None
+    model = _checked_model(ctrl, env, model)
     b = int(episodes.index.shape[0])
     state, _ = envlib.reset_to(env, episodes.start)
     cs = init_controller(ctrl, env, model, episodes, key)
