@@ -43,8 +43,11 @@ from contactjax.config import Config, EvalConfig
 from contactjax.data import device as data_device
 from contactjax.data.windows import start_range
 from contactjax.eval import report
-from contactjax.eval.evaluate import HELD_OUT, LoadedRun, evaluate_run, pool_windows
+from contactjax.eval.evaluate import evaluate_run
 from contactjax.eval.results import RunEvaluation, Variant
+from contactjax.eval.runs import LoadedRun
+from contactjax.eval.splits import HELD_OUT
+from contactjax.eval.windows import pool_windows
 from contactjax.model import api
 from contactjax.model.losses import TERM_NAMES
 from contactjax.model.model import ModelSpec

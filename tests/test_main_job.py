@@ -20,6 +20,9 @@ from contactjax import main_job  # noqa: E402
 from contactjax.data.windows import gather_windows, spread_windows  # noqa: E402
 from contactjax.eval import evaluate as ev  # noqa: E402
 from contactjax.eval.metrics import latent_scale, pooled_spread  # noqa: E402
+from contactjax.eval.runs import LoadedRun  # noqa: E402
+from contactjax.eval.splits import HELD_OUT  # noqa: E402
+from contactjax.eval.windows import pool_windows  # noqa: E402
 from contactjax.model import api  # noqa: E402
 from contactjax.train import checkpoint as ckpt  # noqa: E402
 from contactjax.train.signals import StopFlag  # noqa: E402
@@ -220,11 +223,11 @@ def test_brief_evaluation_matches_the_public_api(brief):
 
 def test_brief_evaluation_does_not_depend_on_the_windows_per_call(brief, tmp_path):
     cfg, eval_pool, model, res = brief
-    run = ev.LoadedRun(name="residual", path=tmp_path, config=cfg, spec=model.spec,
+    run = LoadedRun(name="residual", path=tmp_path, config=cfg, spec=model.spec,
                        params=model.params, step=4)
-    ws = ev.pool_windows(eval_pool, cfg.data, main_job.held_out_windows(cfg, eval_pool))
+    ws = pool_windows(eval_pool, cfg.data, main_job.held_out_windows(cfg, eval_pool))
     ecfg = dataclasses.replace(main_job.BRIEF_EVAL, batch_size=3, video=False)  # pads the last
-    three = main_job.curves(ev.evaluate_run(run, ecfg, {ev.HELD_OUT: ws}))
+    three = main_job.curves(ev.evaluate_run(run, ecfg, {HELD_OUT: ws}))
     whole = main_job.curves(res)
     assert three["n_windows"] == whole["n_windows"]
     for k in ("rollout_error", "iou_m", "iou_e", "latent_spread"):

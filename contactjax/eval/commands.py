@@ -17,7 +17,8 @@ import json
 from pathlib import Path
 
 from contactjax.config import BASELINE_KINDS, EvalConfig, OODConfig
-from contactjax.eval.evaluate import evaluate_runs, expand_run_dirs
+from contactjax.eval.evaluate import evaluate_runs
+from contactjax.eval.runs import expand_run_dirs
 
 
 def _pair(text: str) -> tuple[float, float]:

@@ -25,7 +25,13 @@ from contactjax.config import (
 from contactjax.data.shards import pool_from_record
 from contactjax.data.windows import gather_windows
 from contactjax.eval import evaluate as ev
+from contactjax.eval import probes as pr
 from contactjax.eval import report as rp
+from contactjax.eval import runs as rn
+from contactjax.eval import simulate as sm
+from contactjax.eval import splits as sp
+from contactjax.eval import sums as su
+from contactjax.eval import windows as wn
 from contactjax.eval.results import Variant
 
 H, K, HW = 4, 3, 16
@@ -49,7 +55,7 @@ def _config(kind: str, seed: int) -> Config:
     return cfg.replace(train=dataclasses.replace(cfg.train, seed=seed))
 
 
-def _windows(n: int, seed: int) -> ev.WindowSet:
+def _windows(n: int, seed: int) -> wn.WindowSet:
     """n synthetic windows: a pool of n trajectories of exactly one window each (t_0 = K-1)."""
     rng = np.random.default_rng(seed)
     T = K + H
@@ -72,12 +78,12 @@ def _windows(n: int, seed: int) -> ev.WindowSet:
            "status": np.zeros(n, np.int32), "visible": np.ones((n, T), np.uint8)}
     pool = jax.device_put(pool_from_record(rec, ("rgb", "depth"), 0.025))
     targets = rng.normal(0, 0.05, (n, H + 1, 9)).astype(np.float32)
-    return ev.WindowSet(pool=pool, traj=np.arange(n, dtype=np.int32),
+    return wn.WindowSet(pool=pool, traj=np.arange(n, dtype=np.int32),
                         t0=np.full(n, K - 1, np.int32), data=_config("residual", 0).data,
                         targets=targets)
 
 
-def _gathered(ws: ev.WindowSet):
+def _gathered(ws: wn.WindowSet):
     """All windows of a set as one numpy Batch (the test's independent view of them)."""
     return jax.tree.map(np.asarray, gather_windows(ws.pool, ws.traj, ws.t0, ws.data))
 
@@ -110,7 +116,7 @@ def results(runs):
     splits = {"in_distribution": _windows(5, 1), "ood": _windows(5, 2)}
     out = []
     for d, _ in dirs:
-        run = ev.load_run(d)
+        run = rn.load_run(d)
         out.append((run, ev.evaluate_run(run, ECFG, splits, fit)))
     return out, splits
 
@@ -118,7 +124,7 @@ def results(runs):
 def test_load_run_restores_parameters(runs):
     _, dirs = runs
     d, params = dirs[0]
-    run = ev.load_run(d)
+    run = rn.load_run(d)
     assert run.kind == "residual" and run.seed == 0 and run.step == 7
     same = jax.tree.map(lambda a, b: bool(np.array_equal(a, b)), run.params, params)
     assert all(jax.tree.leaves(same))
@@ -133,16 +139,16 @@ def test_load_run_reads_the_best_checkpoint_on_request(runs, tmp_path):
     write_config(tmp_path, cfg)
     save_checkpoint(tmp_path, _State(params, {}, jnp.asarray(7)), cfg)
     with pytest.raises(FileNotFoundError, match="best.ckpt does not exist"):
-        ev.load_run(tmp_path, checkpoint="best")
+        rn.load_run(tmp_path, checkpoint="best")
     doubled = jax.tree.map(lambda a: 2 * a, params)
     save_checkpoint(tmp_path, _State(doubled, {}, jnp.asarray(5)), cfg, eval_loss=0.25)
-    best = ev.load_run(tmp_path, checkpoint="best")
+    best = rn.load_run(tmp_path, checkpoint="best")
     assert best.step == 5 and best.checkpoint == "best"
     assert all(jax.tree.leaves(jax.tree.map(lambda a, b: bool(np.array_equal(a, b)),
                                             best.params, doubled)))
-    assert ev.load_run(tmp_path).step == 7  # "latest" is untouched
+    assert rn.load_run(tmp_path).step == 7  # "latest" is untouched
     with pytest.raises(ValueError, match="which: expected one of"):
-        ev.load_run(tmp_path, checkpoint="last")
+        rn.load_run(tmp_path, checkpoint="last")
 
 
 def test_metrics_against_an_independent_recomputation(results):
@@ -151,8 +157,8 @@ def test_metrics_against_an_independent_recomputation(results):
     ws = splits["in_distribution"]
     spec = run.spec
     batch = _gathered(ws)
-    x = np.asarray(ev.encode_times(run.params, spec, jnp.asarray(batch.frames)))
-    x_hat, status = ev.model_rollout(run.params, spec, jnp.asarray(x[:, 0]),
+    x = np.asarray(su.encode_times(run.params, spec, jnp.asarray(batch.frames)))
+    x_hat, status = su.model_rollout(run.params, spec, jnp.asarray(x[:, 0]),
                                      jnp.asarray(batch.u), batch.dt, 1, False)
     assert int(status) == 0
     from contactjax.model.model import decode
@@ -233,17 +239,17 @@ def test_diverged_rollouts_are_excluded_and_counted(results):
     ws = results[1]["in_distribution"]
     b = jax.tree.map(jnp.asarray, _gathered(ws))
     t = jnp.asarray(ws.targets)
-    x = ev.encode_times(run.params, run.spec, b.frames)
-    probe = ev.pr.fit_linear_probe(np.asarray(x).reshape(-1, 4), ws.targets.reshape(-1, 9))
+    x = su.encode_times(run.params, run.spec, b.frames)
+    probe = pr.fit_linear_probe(np.asarray(x).reshape(-1, 4), ws.targets.reshape(-1, 9))
     x_bad = x.at[1, 3].set(jnp.inf)
-    s = ev.rollout_sums(run.params, run.spec, b, t, x, x_bad, probe, jnp.ones(5))
+    s = su.rollout_sums(run.params, run.spec, b, t, x, x_bad, probe, jnp.ones(5))
     assert float(s["finite"]) == 4 and float(s["windows"]) == 5
     np.testing.assert_allclose(s["latent_err"], 0.0)
     assert float(s["latent_err/w"][0]) == 4
-    _, sc = ev._finish_rollout({k: np.asarray(v) for k, v in s.items()}, 1.0)
+    _, sc = su.finish_rollout({k: np.asarray(v) for k, v in s.items()}, 1.0)
     assert sc["diverged_fraction"] == pytest.approx(0.2)
-    none = ev.rollout_sums(run.params, run.spec, b, t, x, x_bad, probe, jnp.zeros(5))
-    ph, _ = ev._finish_rollout({k: np.asarray(v) for k, v in none.items()}, 1.0)
+    none = su.rollout_sums(run.params, run.spec, b, t, x, x_bad, probe, jnp.zeros(5))
+    ph, _ = su.finish_rollout({k: np.asarray(v) for k, v in none.items()}, 1.0)
     assert math.isnan(ph["iou_e"][0])
     # no window left: no contact score either (not the empty confusion matrix's 0 / 1)
     for k in ("contact_acc", "contact_precision", "contact_recall", "contact_f1"):
@@ -306,7 +312,7 @@ def test_pose_targets_from_record_read_the_scene_joints():
     q[..., adr + 3:adr + 7] = (math.cos(yaw / 2), 0, 0, math.sin(yaw / 2))
     for i, name in enumerate(("x", "y", "z", "yaw", "finger")):
         q[..., m.jnt_qposadr[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, name)]] = 0.1 * (i + 1)
-    y = ev.pose_targets_from_record({"qpos": q}, sim)
+    y = sm.pose_targets_from_record({"qpos": q}, sim)
     # the default object is a box: its image repeats every 180 deg of yaw, the probe reads 2 yaw
     np.testing.assert_allclose(y[0, 0], [0.1, -0.05, math.cos(2 * yaw), math.sin(2 * yaw), 0.1,
                                          0.2, 0.3, 0.4, 0.5], atol=1e-6)
@@ -329,7 +335,7 @@ def test_make_windows_matches_the_data_stage_reader():
     cfg = _config("residual", 0)
     cfg = cfg.replace(data=dataclasses.replace(cfg.data, stride=2, H=2, n_frames=t))
     targets = rng.random((n, t, 9)).astype(np.float32)
-    ws = ev.make_windows(rec, cfg, 2, targets)
+    ws = wn.make_windows(rec, cfg, 2, targets)
     np.testing.assert_array_equal(ws.traj, [0, 0, 2, 2])  # trajectory 1 is flagged
     np.testing.assert_array_equal(ws.t0, [4, 7, 4, 7])  # starts in [(K-1)S, T-1-HS] = [4, 7]
     ref = windows_from_record(rec, ws.traj, ws.t0, cfg.data, cfg.render.channels, 0.025)
@@ -339,27 +345,27 @@ def test_make_windows_matches_the_data_stage_reader():
     np.testing.assert_allclose(ws.controls(), ref.u, rtol=1e-6)
     np.testing.assert_array_equal(ws.targets[1], targets[0, [7, 9, 11]])
     with pytest.raises(ValueError, match="flagged"):
-        ev.make_windows(dict(rec, status=np.ones(n, np.int32)), cfg, 1, targets)
+        wn.make_windows(dict(rec, status=np.ones(n, np.int32)), cfg, 1, targets)
 
 
 def test_split_configs_and_ood():
     cfg = _config("residual", 0)
     e = EvalConfig(horizon_s=2.0, starts_per_traj=1)
-    sc = ev.split_configs(cfg, e)
+    sc = sp.split_configs(cfg, e)
     assert sc["in_distribution"].data.H == 80  # 2 s / 25 ms
     assert sc["in_distribution"].data.n_frames == (K - 1 + 80) + 1
     assert sc["ood"].sim.objects[0].friction_range == e.ood.friction_range
     assert sc["ood"].render == cfg.render and sc["ood"].sim.timestep == cfg.sim.timestep
-    assert "ood" not in ev.split_configs(cfg, dataclasses.replace(e, ood=None))
+    assert "ood" not in sp.split_configs(cfg, dataclasses.replace(e, ood=None))
     # an object of fixed scale (a mesh, or a compound with mesh parts) keeps its size
     mesh_t = ObjectConfig(kind="compound", size_range=(0.04, 0.04), parts=(
         PartConfig("mesh", pos=(0.0, 0.0, 0.0), mesh_file="t.obj"),))
-    ood = ev.ood_sim_config(dataclasses.replace(cfg.sim, objects=(mesh_t,)), e.ood)
+    ood = sp.ood_sim_config(dataclasses.replace(cfg.sim, objects=(mesh_t,)), e.ood)
     assert ood.objects[0].size_range == (0.04, 0.04)
     assert ood.objects[0].mass_range == e.ood.mass_range
     # longer training trajectories: held-out windows start anywhere training windows could
     long = cfg.replace(data=dataclasses.replace(cfg.data, n_frames=30, stride=2))
-    d = ev.split_configs(long, dataclasses.replace(e, starts_per_traj=3))["in_distribution"].data
+    d = sp.split_configs(long, dataclasses.replace(e, starts_per_traj=3))["in_distribution"].data
     train_hi = 30 - 1 - H * 2
     assert d.H == 40 and d.n_frames == train_hi + 40 * 2 + 1
     from contactjax.data.windows import start_range
@@ -381,12 +387,12 @@ def test_errors(tmp_path, runs):
         EvalConfig(hard_gate=1)
     with pytest.raises(ValueError, match="friction_range"):
         OODConfig(friction_range=(0.5, 0.1))
-    run = ev.load_run(runs[1][0][0])
+    run = rn.load_run(runs[1][0][0])
     with pytest.raises(ValueError, match="pass fit_ws"):
         ev.evaluate_run(run, ECFG, {"in_distribution": _windows(2, 3)})
     with pytest.raises(ValueError, match="at least one split"):
         ev.evaluate_run(run, ECFG, {})
     with pytest.raises(FileNotFoundError, match="no config.json"):
-        ev.expand_run_dirs([tmp_path])
+        rn.expand_run_dirs([tmp_path])
     with pytest.raises(FileNotFoundError, match="not a run directory"):
-        ev.load_run(tmp_path)
+        rn.load_run(tmp_path)

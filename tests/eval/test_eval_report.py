@@ -9,6 +9,7 @@ import pytest
 import scipy.stats as st
 
 from contactjax.eval import report as R
+from contactjax.eval import video as V
 from contactjax.eval.results import Row, RunEvaluation, Variant
 
 HS = [0.0, 0.5, 1.0, 1.5, 2.0]
@@ -86,7 +87,7 @@ def test_write_report_files(tmp_path):
     rng = np.random.default_rng(0)
     gt = {"mask_m": rng.random((t, hh, ww)) > 0.5, "mask_e": rng.random((t, hh, ww)) > 0.5,
           "flow_m": rng.normal(size=(t, hh, ww, 2)), "flow_e": rng.normal(size=(t, hh, ww, 2))}
-    frames = R.rollout_frames(rng.random((t, hh, ww, 3)), gt, gt, scale=2, times_s=HS)
+    frames = V.rollout_frames(rng.random((t, hh, ww, 3)), gt, gt, scale=2, times_s=HS)
     assert frames.shape == (t, 2 * hh * 2, 5 * ww * 2, 3) and frames.dtype == np.uint8
     runs = _runs()
     runs[0].video = {"rgb": rng.random((t, hh, ww, 3)), "gt": gt, "pred": gt}
@@ -104,7 +105,7 @@ def test_write_report_files(tmp_path):
 
 def test_flow_colours():
     # +u is red, +v (down in the image) is hue 1/4: yellow-green; zero flow is black
-    rgb = R.flow_to_rgb(np.array([[1.0, 0.0], [0.0, 1.0], [0.0, 0.0]]), 1.0)
+    rgb = V.flow_to_rgb(np.array([[1.0, 0.0], [0.0, 1.0], [0.0, 0.0]]), 1.0)
     np.testing.assert_array_equal(rgb[0], [255, 0, 0])
     np.testing.assert_array_equal(rgb[1], [128, 255, 0])
     np.testing.assert_array_equal(rgb[2], [0, 0, 0])
