@@ -39,6 +39,7 @@ from typing import Any
 import jax
 import numpy as np
 
+from contactjax._figures import pyplot, save_png
 from contactjax.config import Config, EvalConfig
 from contactjax.data import device as data_device
 from contactjax.data.windows import start_range
@@ -117,12 +118,7 @@ def _curve(records: list[dict[str, Any]]) -> tuple[list[int], list[float]]:
 
 def plot_losses(path: Path, records: dict[str, list[dict[str, Any]]]) -> Path:
     """Training and held-out total loss (eq. 20) vs step of each model, as a PNG."""
-    import matplotlib  # pyplot is slow to import: only the report needs it
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(6.5, 4.2))
+    fig, ax = pyplot().subplots(figsize=(6.5, 4.2))
     colors = {"residual": "tab:blue", "blackbox": "tab:orange"}
     for kind, recs in records.items():
         x, y = _curve([r for r in recs if r.get("kind") == "train"])
@@ -133,9 +129,7 @@ def plot_losses(path: Path, records: dict[str, list[dict[str, Any]]]) -> Path:
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return save_png(fig, path, dpi=110)
 
 
 def _fmt(v: Any) -> str:

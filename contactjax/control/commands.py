@@ -43,6 +43,7 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from contactjax._args import positive_int, seed_int
+from contactjax._figures import write_gif
 from contactjax._files import atomic_write_text
 from contactjax.config import PLANNERS, TASKS, Config, PlannerConfig, TaskConfig, resolve, to_dict
 from contactjax.control import closed_loop, report, tasks
@@ -294,12 +295,12 @@ def _run_setup(setup: Setup, env: Any, episodes: Any, model: Any, run: RunSettin
             env, ctrl, eps, jax.random.fold_in(jax.random.key(run.seed), 1), model=model,
             video=n_gifs,
             on_step=lambda r: bar.set_postfix_str(f"{setup.name} step {r}/{ctrl.n_replans}"))
-        fps = 1.0 / (ctrl.planner.frames_per_replan * env.frame_dt)
+        frame_ms = 1e3 * ctrl.planner.frames_per_replan * env.frame_dt  # one per replanning
         for j, i in enumerate(idx[:n_gifs]):
             frames = report.episode_frames(out.video, j, np.asarray(eps.goal_mask_m[j]),
                                            np.asarray(eps.goal_mask_e[j]), setup.task.name)
-            report.write_gif(run.out / "gifs" / setup.name / f"ep_{i:05d}.gif", frames,
-                             fps=fps, scale=max(1, 128 // env.config.render.width))
+            write_gif(run.out / "gifs" / setup.name / f"ep_{i:05d}.gif", frames,
+                      frame_ms=frame_ms, scale=max(1, 128 // env.config.render.width))
         for rec in out.records:
             atomic_write_text(d / f"ep_{rec['index']:05d}.json", json.dumps(rec))
         timings.append({"batch": len(idx), "plan_ms": out.plan_ms,

@@ -17,7 +17,8 @@ from typing import Any
 
 import numpy as np
 
-from contactjax._files import atomic_open, atomic_write_text
+from contactjax._figures import pyplot, save_png
+from contactjax._files import atomic_write_text
 
 Z95 = 1.959963984540054  # the standard normal's 97.5% quantile
 
@@ -105,12 +106,7 @@ def label(s: dict) -> str:
 
 def plot_success(path: Path, summaries: Sequence[dict]) -> Path:
     """success-vs-time plot (one line per setup) as a PNG."""
-    import matplotlib  # pyplot is slow to import: only the report needs it
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(7, 4.2))
+    fig, ax = pyplot().subplots(figsize=(7, 4.2))
     t_max = max(s["time_limit_s"] for s in summaries)
     times = np.linspace(0.0, t_max, 200)
     for s in summaries:
@@ -121,10 +117,7 @@ def plot_success(path: Path, summaries: Sequence[dict]) -> Path:
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7, loc="upper left")
     fig.tight_layout()
-    with atomic_open(path) as f:
-        fig.savefig(f, format="png", dpi=110)
-    plt.close(fig)
-    return path
+    return save_png(fig, path, dpi=110)
 
 
 def _fmt(x: float | None, spec: str = ".2f") -> str:
@@ -200,16 +193,5 @@ def episode_frames(steps: Sequence[dict], j: int, goal_m: np.ndarray, goal_e: np
     return np.stack(out)
 
 
-def write_gif(path: Path, frames: np.ndarray, fps: float, scale: int = 1) -> Path:
-    """frames [S, H, W, 3] uint8 as a looping GIF, each pixel `scale` x `scale` (atomic)."""
-    import imageio.v3 as iio  # only the GIFs need it
-
-    big = frames.repeat(scale, axis=1).repeat(scale, axis=2)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    with atomic_open(path) as f:
-        iio.imwrite(f, big, extension=".gif", duration=1000.0 / fps, loop=0)
-    return path
-
-
 __all__ = ["episode_frames", "label", "outline", "plot_success", "success_curve", "summarize",
-           "wilson_interval", "write_gif", "write_report"]
+           "wilson_interval", "write_report"]

@@ -13,6 +13,7 @@ from typing import Any
 
 import numpy as np
 
+from contactjax._figures import pyplot, save_png, write_gif
 from contactjax.config import Config
 
 PANELS = ("rgb", "depth", "mask_m", "mask_e", "flow_m", "flow_e")
@@ -84,12 +85,6 @@ def write_preview(rec: Mapping[str, np.ndarray], out_dir: str | Path, config: Co
     Raises:
       ValueError: on n_rows < 1 or scale < 1.
     """
-    import matplotlib
-
-    matplotlib.use("Agg", force=False)
-    import imageio.v3 as iio
-    import matplotlib.pyplot as plt
-
     if not isinstance(n_rows, int) or n_rows < 1:
         raise ValueError(f"n_rows={n_rows!r} is invalid; expected an int >= 1")
     if not isinstance(scale, int) or scale < 1:
@@ -103,11 +98,25 @@ def write_preview(rec: Mapping[str, np.ndarray], out_dir: str | Path, config: Co
         n = with_contact[0]
     t_total = rec["rgb"].shape[1]
     rows = sorted(set(np.linspace(0, t_total - 1, min(n_rows, t_total)).round().astype(int)))
-    imgs, scales = panels(rec, n, rows)
     dt = config.sim.frame_dt
+    png = _write_grid(out_dir / "preview.png", rec, n, rows, dt)
+    strips, _ = panels(rec, n, list(range(t_total)))
+    sep = np.full((rec["rgb"].shape[2], 2, 3), 255, np.uint8)
+    gif_frames = [np.concatenate([x for p in row for x in (p, sep)][:-1], axis=1)
+                  for row in strips]
+    # At least 100 ms a frame (slower than real time for short frame intervals) so a person
+    # can follow it.
+    gif = write_gif(out_dir / "preview.gif", np.stack(gif_frames),
+                    frame_ms=max(round(dt * 1000), 100), scale=scale)
+    return {"png": str(png), "gif": str(gif), "trajectory": n}
 
-    fig, axes = plt.subplots(len(rows), len(PANELS), squeeze=False,
-                             figsize=(1.9 * len(PANELS), 2.0 * len(rows) + 0.6))
+
+def _write_grid(path: Path, rec: Mapping[str, np.ndarray], n: int, rows: list[int],
+                dt: float) -> Path:
+    """The PNG grid of trajectory n: one row per frame in `rows`, one column per panel."""
+    imgs, scales = panels(rec, n, rows)
+    fig, axes = pyplot().subplots(len(rows), len(PANELS), squeeze=False,
+                                  figsize=(1.9 * len(PANELS), 2.0 * len(rows) + 0.6))
     for i, t in enumerate(rows):
         for j, name in enumerate(PANELS):
             ax = axes[i, j]
@@ -123,24 +132,7 @@ def write_preview(rec: Mapping[str, np.ndarray], out_dir: str | Path, config: Co
                  f"{scales['depth_max_m']:.2f} m (viridis); flow hue=direction, "
                  f"value=|flow|/{scales['flow_max_px_per_frame']:.2f} px/frame", fontsize=8)
     fig.tight_layout()
-    png = out_dir / "preview.png"
-    fig.savefig(png, dpi=100)
-    plt.close(fig)
-
-    strips, _ = panels(rec, n, list(range(t_total)))
-    sep = np.full((rec["rgb"].shape[2], 2, 3), 255, np.uint8)
-    gif_frames = []
-    for row in strips:
-        parts = []
-        for p in row:
-            parts += [p, sep]
-        strip = np.concatenate(parts[:-1], axis=1)
-        gif_frames.append(np.repeat(np.repeat(strip, scale, axis=0), scale, axis=1))
-    gif = out_dir / "preview.gif"
-    # At least 100 ms a frame (slower than real time for short frame intervals) so a person
-    # can follow it.
-    iio.imwrite(gif, np.stack(gif_frames), duration=max(round(dt * 1000), 100), loop=0)
-    return {"png": str(png), "gif": str(gif), "trajectory": n}
+    return save_png(fig, path, dpi=100)
 
 
 __all__ = ["PANELS", "flow_to_rgb", "panels", "write_preview"]

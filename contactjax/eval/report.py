@@ -20,6 +20,7 @@ from typing import Any
 
 import numpy as np
 
+from contactjax._figures import pyplot, save_png
 from contactjax.eval.results import Aggregate, AggregateRow, RunEvaluation, Variant, check_horizons
 from contactjax.eval.stats import t_interval
 from contactjax.eval.video import write_videos
@@ -324,16 +325,11 @@ def plot_metric(agg: Aggregate, split: str, metric: str, path: str | Path) -> Pa
     Right: the same means together with the classical baselines fitted in each model's latent
     space (no bands; log scale when the values span more than two decades).
     """
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
     hs = np.asarray(agg.horizons_s)
     label, unit, lower = METRICS.get(metric, (metric, "", True))
     entries = {r.variant: r.per_horizon[metric] for r in agg.split_rows(split)
                if metric in r.per_horizon}
-    fig, axes = plt.subplots(1, 2, figsize=(10.0, 3.8), dpi=110)
+    fig, axes = pyplot().subplots(1, 2, figsize=(10.0, 3.8), dpi=110)
     for panel, ax in enumerate(axes):
         shown = []
         for var, m in entries.items():
@@ -358,11 +354,7 @@ def plot_metric(agg: Aggregate, split: str, metric: str, path: str | Path) -> Pa
     axes[0].set_ylabel(f"{label}{f' ({unit})' if unit else ''}", fontsize=8)
     fig.suptitle(f"{SPLIT_TITLES.get(split, split).split(' (')[0]}: {label}", fontsize=9)
     fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path)
-    plt.close(fig)
-    return path
+    return save_png(fig, path)
 
 
 # ---------------------------------------------------------------------------- everything

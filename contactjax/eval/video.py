@@ -13,11 +13,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from contactjax._figures import write_gif
 from contactjax._types import Array
 from contactjax.data.windows import Batch
 from contactjax.eval.results import RunEvaluation
 from contactjax.eval.runs import LoadedRun
 from contactjax.model import model as md
+
+FRAME_MS = 100  # one window time per frame, slow enough to follow
 
 
 def video_payload(run: LoadedRun, b: Batch, x_hat: Array) -> dict[str, Any]:
@@ -112,19 +115,6 @@ def _label(frame: np.ndarray, labels: Sequence[str]) -> np.ndarray:
     return np.asarray(img)
 
 
-def write_video(path: str | Path, frames: np.ndarray, fps: float = 10.0) -> Path:
-    """Writes uint8 frames [T, H, W, 3] as a GIF (or MP4 when imageio's ffmpeg plugin exists)."""
-    import imageio.v3 as iio
-
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    if path.suffix == ".gif":
-        iio.imwrite(path, frames, duration=1000.0 / fps, loop=0)
-    else:
-        iio.imwrite(path, frames, fps=fps)
-    return path
-
-
 def write_videos(out_dir: str | Path, runs: Sequence[RunEvaluation]) -> list[Path]:
     """videos/rollout_<kind>.gif of the first run of each model kind that has a video payload."""
     out, seen = [], set()
@@ -134,8 +124,9 @@ def write_videos(out_dir: str | Path, runs: Sequence[RunEvaluation]) -> list[Pat
         seen.add(r.kind)
         frames = rollout_frames(r.video["rgb"], r.video["gt"], r.video["pred"], scale=3,
                                 times_s=r.horizons_s)
-        out.append(write_video(Path(out_dir) / "videos" / f"rollout_{r.kind}.gif", frames))
+        out.append(write_gif(Path(out_dir) / "videos" / f"rollout_{r.kind}.gif", frames,
+                             frame_ms=FRAME_MS))
     return out
 
 
-__all__ = ["flow_to_rgb", "rollout_frames", "video_payload", "write_video", "write_videos"]
+__all__ = ["flow_to_rgb", "rollout_frames", "video_payload", "write_videos"]

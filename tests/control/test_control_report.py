@@ -57,7 +57,7 @@ def test_summary_numbers(tmp_path):
         report.summarize([], timings, setup)
 
 
-def test_outline_and_gif(tmp_path):
+def test_outline_and_episode_frames():
     m = np.zeros((6, 6), bool)
     m[1:5, 1:5] = True
     edge = report.outline(m)
@@ -67,7 +67,3 @@ def test_outline_and_gif(tmp_path):
     frames = report.episode_frames(steps, 0, m, m, "push")
     assert frames.shape == (3, 6, 18, 3)
     assert (frames[0, 1, 1] == report.GOAL_RGB).all()  # the goal's outline on the camera view
-    path = report.write_gif(tmp_path / "g" / "a.gif", frames, fps=10, scale=2)
-    import imageio.v3 as iio
-
-    assert iio.imread(path, index=None).shape[:3] == (3, 12, 36)
