@@ -192,9 +192,12 @@ def table(rows: Sequence[dict[str, Any]], columns: Sequence[str] | None = None) 
 
 
 def report(name: str, rows: list[dict[str, Any]], out: Path | None, *,
-           notes: Sequence[str] = (), columns: Sequence[str] | None = None) -> dict[str, Any]:
-    """Prints the table with the environment line and writes the JSON report if asked."""
-    result = {"benchmark": name, "env": env(), "rows": rows, "notes": list(notes)}
+           notes: Sequence[str] = (), columns: Sequence[str] | None = None,
+           extra: dict[str, Any] | None = None) -> dict[str, Any]:
+    """Prints the table with the environment line and writes the JSON report if asked;
+    `extra` adds entries to the JSON (not printed), e.g. the full measurements behind the rows."""
+    result = {"benchmark": name, "env": env(), "rows": rows, "notes": list(notes),
+              **(extra or {})}
     e = result["env"]
     print(f"\n== {name} | {e['device']} ({e['backend']}, {e['n_devices']} dev) | jax {e['jax']}"
           f"{' | mujoco ' + e['mujoco'] if 'mujoco' in e else ''} | {e['date']}")

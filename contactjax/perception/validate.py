@@ -22,18 +22,13 @@ returns the metrics of `compare`:
   exact poses, on the analytic mask and clean depth: the part of the flow error that comes
   from finite differences at the frame rate, not from perception.
 
-    python -m contactjax.perception.validate [--size small|full] [--noise none,kinect]
-                                             [--out FILE.json]
+`benchmarks/bench_perception_labels.py` (`contactjax bench --only perception_labels`) runs
+`validate` for each noise preset and tabulates `goal_rows`.
 """
 
 from __future__ import annotations
 
-import argparse
-import json
-import sys
 import time
-from collections.abc import Sequence
-from pathlib import Path
 from typing import Any
 
 import jax
@@ -46,8 +41,6 @@ from contactjax.config import (
     DepthNoiseConfig,
     PerceptionConfig,
     RenderConfig,
-    depth_noise_preset,
-    perception_preset,
 )
 from contactjax.perception import icp as icp_mod
 from contactjax.perception.contact import contact_from_ft, fd_acceleration, free_acceleration
@@ -286,42 +279,3 @@ def goal_rows(results: dict[str, dict[str, Any]]) -> list[dict[str, Any]]:
                                 and row["pose_deg"] <= g["pose_deg"])
         rows.append(row)
     return rows
-
-
-def _table(rows: list[dict[str, Any]]) -> str:
-    cols = list(dict.fromkeys(k for r in rows for k in r))
-    cell = lambda v: f"{v:.4g}" if isinstance(v, float) else str(v)  # noqa: E731
-    cells = [[cell(r.get(c, "")) for c in cols] for r in rows]
-    w = [max(len(c), *(len(x[i]) for x in cells)) for i, c in enumerate(cols)]
-    line = lambda xs: "  ".join(x.ljust(n) for x, n in zip(xs, w, strict=True))  # noqa: E731
-    return "\n".join([line(cols), line(["-" * n for n in w]), *map(line, cells)])
-
-
-def main(argv: Sequence[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m contactjax.perception.validate",
-                                description=__doc__.split("\n")[0])
-    p.add_argument("--size", choices=sorted(SIZES), default="small")
-    p.add_argument("--noise", default="none,kinect",
-                   help="comma-separated noise presets (none, kinect)")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--out", type=Path, default=None, help="write the JSON here")
-    args = p.parse_args(argv)
-    config = validation_config(args.size)
-    results = {}
-    for name in [s.strip() for s in args.noise.split(",") if s.strip()]:
-        try:
-            noise, pcfg = depth_noise_preset(name), perception_preset(name)
-        except ValueError as e:
-            print(f"validate: error: {e}", file=sys.stderr)
-            return 2
-        results[name] = validate(config, pcfg, noise, config.data.n_traj, args.seed)
-    print(_table(goal_rows(results)))
-    if args.out is not None:
-        args.out.parent.mkdir(parents=True, exist_ok=True)
-        args.out.write_text(json.dumps({"size": args.size, "goals": GOALS, "results": results},
-                                       indent=2))
-    return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())
