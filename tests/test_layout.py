@@ -5,6 +5,7 @@ modules import each other in a cycle (lazy imports inside functions count)."""
 from __future__ import annotations
 
 import ast
+import re
 from pathlib import Path
 
 import pytest
@@ -174,6 +175,27 @@ def test_the_layout_names_every_folder():
     units = {p.name if p.is_dir() else p.stem for p in PKG.iterdir()
              if (p.is_dir() and (p / "__init__.py").exists()) or p.suffix == ".py"}
     assert units <= set(SHARED) | set(STAGES) | set(TOP), units - set(SHARED + STAGES + TOP)
+
+
+def _layout_section() -> str:
+    text = (PKG.parent / "README.md").read_text()
+    start = text.index("## Layout")
+    end = text.find("\n## ", start + 1)
+    return text[start:] if end < 0 else text[start:end]
+
+
+def test_the_readme_layout_names_files_that_exist_and_every_unit():
+    """README's Layout section is where a newcomer finds the file of each stage: keep it true."""
+    section = _layout_section()
+    named = re.findall(r"`([\w/]+\.py)`", section)
+    assert len(named) > 20, named
+    basenames = {p.name for p in PKG.rglob("*.py")}
+    # a path is inside contactjax/ or the repository; a bare name is a module of some stage
+    missing = [n for n in named if not ((PKG / n).is_file() or (PKG.parent / n).is_file()
+                                        if "/" in n else n in basenames)]
+    assert not missing, f"README.md's Layout section names files that do not exist: {missing}"
+    for unit in (*STAGES, *SHARED):
+        assert re.search(rf"`{unit}(/|\.py)", section), f"README's Layout never names {unit}"
 
 
 # ---------------------------------------------------------------------------- the checks fail
