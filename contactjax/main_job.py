@@ -309,6 +309,13 @@ def run(config: Config, out: str | Path, *, progress: bool = True,
     # the shipped models see the same held-out trajectories only when the job simulated its own
     shipped = evaluate_shipped(config, out) if own_pools else []
     summary["shipped"] = [ev.run for ev in shipped]
+    _write_report(config, out, summary, evals)
+    return summary
+
+
+def _write_report(config: Config, out: Path, summary: dict[str, Any],
+                  evals: dict[str, RunEvaluation]) -> None:
+    """out/report.md (training sections, then the evaluation's), results.json, summary.json."""
     note = scale_note(config, evals)
     meta = {"device": f"{summary['device']} · jax {summary['jax']}", "date": summary["date"]}
     sections = training_sections(summary) + ([note] if note else [])
@@ -316,7 +323,6 @@ def run(config: Config, out: str | Path, *, progress: bool = True,
                         title=f"contactjax main job: `{summary['name']}`",
                         extra={"job": {k: summary[k] for k in ("name", "timings_s")}})
     (out / "summary.json").write_text(json.dumps(summary, indent=2, default=str))
-    return summary
 
 
 # ---------------------------------------------------------------------------- command

@@ -152,6 +152,31 @@ def _cell(mean: float, lo: float, hi: float) -> str:
     return f"{_fmt(mean)} [{_fmt(lo)}, {_fmt(hi)}]"
 
 
+def _at(entry: AggregateRow | None, metric: str, i: int) -> tuple | None:
+    """(mean, lo, hi, seeds) of a metric at horizon i of an aggregate row, or None."""
+    if entry is None or metric not in entry.per_horizon:
+        return None
+    e = entry.per_horizon[metric]
+    return e["mean"][i], e["lo"][i], e["hi"][i], e["n"]
+
+
+def _ratio_row(name: str, a: tuple | None, b: tuple | None) -> dict[str, Any]:
+    """The target row "a <= 0.7 x b with non-overlapping intervals" (`_at` values)."""
+    if a is None or b is None or a[0] is None or b[0] is None:
+        return {"target": name, "measured": "not measured", "status": "n/a", "note": ""}
+    ratio = a[0] / b[0] if b[0] > 0 else math.inf
+    n = min(a[3], b[3])
+    measured = f"{_cell(*a[:3])} vs {_cell(*b[:3])} (ratio {_fmt(ratio)})"
+    if n < 2:
+        status, note = ("n/a", f"{n} seed: no interval, ratio only "
+                        f"({'meets' if ratio <= 0.7 else 'misses'} 0.7)")
+    else:
+        apart = a[2] < b[1]
+        status = "pass" if ratio <= 0.7 and apart else "fail"
+        note = f"{n} seeds; intervals {'do not overlap' if apart else 'overlap'}"
+    return {"target": name, "measured": measured, "status": status, "note": note}
+
+
 def check_targets(agg: Aggregate, *, split: str = "in_distribution",
                   model: str = "residual", baseline: str = "blackbox",
                   t_mask_s: float = 1.0, t_probe_s: float = 1.0) -> list[dict[str, Any]]:
@@ -170,12 +195,6 @@ def check_targets(agg: Aggregate, *, split: str = "in_distribution",
     rows: list[dict[str, Any]] = []
     hs = agg.horizons_s
     mod, base = agg.row(split, Variant(model)), agg.row(split, Variant(baseline))
-
-    def per_h(entry, metric, i):
-        if entry is None or metric not in entry.per_horizon:
-            return None
-        e = entry.per_horizon[metric]
-        return e["mean"][i], e["lo"][i], e["hi"][i], e["n"]
 
     def threshold_row(name, val, ok_fn, note=""):
         if val is None:
@@ -198,31 +217,16 @@ def check_targets(agg: Aggregate, *, split: str = "in_distribution",
     for metric, label in (("latent_err", "raw"), ("latent_err_rel", "scale-normalised"),
                           ("latent_err_rel_contact", "scale-normalised, times in contact"),
                           ("latent_err_rel_free", "scale-normalised, times in free motion")):
-        a, b = per_h(mod, metric, last), per_h(base, metric, last)
         name = (f"{model} latent rollout error ({label}) at {hs[last]:.3g} s <= 0.7 x "
                 f"{baseline}'s, non-overlapping 95% CIs")
-        if a is None or b is None or a[0] is None or b[0] is None:
-            rows.append({"target": name, "measured": "not measured", "status": "n/a",
-                         "note": ""})
-            continue
-        ratio = a[0] / b[0] if b[0] > 0 else math.inf
-        n = min(a[3], b[3])
-        measured = f"{_cell(*a[:3])} vs {_cell(*b[:3])} (ratio {_fmt(ratio)})"
-        if n < 2:
-            status, note = ("n/a", f"{n} seed: no interval, ratio only "
-                            f"({'meets' if ratio <= 0.7 else 'misses'} 0.7)")
-        else:
-            apart = a[2] < b[1]
-            status = "pass" if ratio <= 0.7 and apart else "fail"
-            note = f"{n} seeds; intervals {'do not overlap' if apart else 'overlap'}"
-        rows.append({"target": name, "measured": measured, "status": status, "note": note})
+        rows.append(_ratio_row(name, _at(mod, metric, last), _at(base, metric, last)))
 
     i_mask = horizon_index(hs, t_mask_s)
     threshold_row(f"{model}: object-mask IoU >= 0.7 at {hs[i_mask]:.3g} s",
-                  per_h(mod, "iou_e", i_mask), lambda v: v >= 0.7)
+                  _at(mod, "iou_e", i_mask), lambda v: v >= 0.7)
     i_probe = horizon_index(hs, t_probe_s)
     threshold_row(f"{model}: probe object-position error <= 1 cm at {hs[i_probe]:.3g} s",
-                  per_h(mod, "object_pos_cm", i_probe), lambda v: v <= 1.0)
+                  _at(mod, "object_pos_cm", i_probe), lambda v: v <= 1.0)
     return rows
 
 
@@ -240,6 +244,41 @@ def _table_horizons(hs: Sequence[float], wanted: Sequence[float] = (0.25, 0.5, 1
     return sorted({i for i in idx if i > 0} | {last})
 
 
+def _split_section(agg: Aggregate, split: str, idx: Sequence[int]) -> list[str]:
+    """The markdown lines of one split: seeds, the per-horizon table at horizons idx, the
+    scalar table."""
+    hs, rows = agg.horizons_s, agg.split_rows(split)
+    lines = ["", f"## {SPLIT_TITLES.get(split, split)}", ""]
+    lines.append("Seeds per model: " + ", ".join(f"{r.variant.label}: {r.n_seeds}"
+                                                 for r in rows) +
+                 (" (1 seed: no interval)" if min(r.n_seeds for r in rows) < 2 else ""))
+    lines += ["", "| model | metric | " + " | ".join(f"{hs[i]:.3g} s" for i in idx) + " |",
+              "|---|---|" + "---|" * len(idx)]
+    for metric in TABLE_METRICS:
+        label, unit, _ = METRICS[metric]
+        for r in rows:
+            if metric not in r.per_horizon:
+                continue
+            m = r.per_horizon[metric]
+            cells = [_cell(m["mean"][i], m["lo"][i], m["hi"][i]) for i in idx]
+            div = r.scalars.get("diverged_fraction", {}).get("mean")
+            if div is not None and div >= 1.0:  # say why there is no value
+                cells = ["diverged" if c == "n/a" else c for c in cells]
+            lines.append(f"| {r.variant.label} | {label}{f' ({unit})' if unit else ''} | " +
+                         " | ".join(cells) + " |")
+    lines += ["", "| model | " + " | ".join(SCALAR_LABELS) + " |",
+              "|---|" + "---|" * len(SCALAR_LABELS)]
+    for r in rows:
+        cells = []
+        for k in SCALAR_LABELS:
+            s = r.scalars.get(k)
+            cells.append(_cell(s["mean"], s["lo"], s["hi"]) if s else "")
+        lines.append(f"| {r.variant.label} | " + " | ".join(cells) + " |")
+    lines += ["", "Scalar columns: " + "; ".join(f"{k} = {v}" for k, v in
+                                                SCALAR_LABELS.items()) + "."]
+    return lines
+
+
 def markdown_report(agg: Aggregate, targets: Sequence[Mapping[str, Any]],
                     meta: Mapping[str, Any], plots: Mapping[str, str], videos: Sequence[str],
                     *, title: str = "contactjax evaluation report",
@@ -249,8 +288,7 @@ def markdown_report(agg: Aggregate, targets: Sequence[Mapping[str, Any]],
     `sections`: markdown placed after the header facts and before the evaluation (the main
     job's training tables).
     """
-    hs = agg.horizons_s
-    idx = _table_horizons(hs)
+    idx = _table_horizons(agg.horizons_s)
     lines = [f"# {title}", ""]
     for k, v in meta.items():
         lines.append(f"- **{k}**: {v}")
@@ -263,35 +301,7 @@ def markdown_report(agg: Aggregate, targets: Sequence[Mapping[str, Any]],
     for r in targets:
         lines.append(f"| {r['target']} | {r['measured']} | **{r['status']}** | {r['note']} |")
     for split in agg.splits:
-        rows = agg.split_rows(split)
-        lines += ["", f"## {SPLIT_TITLES.get(split, split)}", ""]
-        lines.append("Seeds per model: " + ", ".join(f"{r.variant.label}: {r.n_seeds}"
-                                                     for r in rows) +
-                     (" (1 seed: no interval)" if min(r.n_seeds for r in rows) < 2 else ""))
-        lines += ["", "| model | metric | " + " | ".join(f"{hs[i]:.3g} s" for i in idx) + " |",
-                  "|---|---|" + "---|" * len(idx)]
-        for metric in TABLE_METRICS:
-            label, unit, _ = METRICS[metric]
-            for r in rows:
-                if metric not in r.per_horizon:
-                    continue
-                m = r.per_horizon[metric]
-                cells = [_cell(m["mean"][i], m["lo"][i], m["hi"][i]) for i in idx]
-                div = r.scalars.get("diverged_fraction", {}).get("mean")
-                if div is not None and div >= 1.0:  # say why there is no value
-                    cells = ["diverged" if c == "n/a" else c for c in cells]
-                lines.append(f"| {r.variant.label} | {label}{f' ({unit})' if unit else ''} | " +
-                             " | ".join(cells) + " |")
-        lines += ["", "| model | " + " | ".join(SCALAR_LABELS) + " |",
-                  "|---|" + "---|" * len(SCALAR_LABELS)]
-        for r in rows:
-            cells = []
-            for k in SCALAR_LABELS:
-                s = r.scalars.get(k)
-                cells.append(_cell(s["mean"], s["lo"], s["hi"]) if s else "")
-            lines.append(f"| {r.variant.label} | " + " | ".join(cells) + " |")
-        lines += ["", "Scalar columns: " + "; ".join(f"{k} = {v}" for k, v in
-                                                    SCALAR_LABELS.items()) + "."]
+        lines += _split_section(agg, split, idx)
     if plots:
         lines += ["", "## Plots", ""]
         for name, path in plots.items():
