@@ -1,7 +1,7 @@
 """contactjax.nn: layers as (init, apply) pairs, the Adam/AdamW optimizer, checkpoint files.
 
-`layers`: Dense, Conv2D, ConvTranspose2D, Upsample2D, DepthToSpace, GroupNorm, LayerNorm, activations,
-Flatten, Reshape, CoordChannels, SpatialSoftmax, SpatialBroadcast, `serial`, the `MLP` / `CNN`
+`layers`: Dense, Conv2D, ConvTranspose2D, Upsample2D, DepthToSpace, GroupNorm, LayerNorm,
+activations, Flatten, Reshape, CoordChannels, SpatialSoftmax, SpatialBroadcast, `serial`, the `MLP` / `CNN`
 builders, initializers and `param_count`.
 `optim`: `adamw` / `adam` (init, update) over pytrees, schedules, clipping, decay masks.
 `serialize`: atomic, checksummed `save` / `load` of pytrees with JSON metadata.
@@ -45,7 +45,8 @@ from contactjax.nn.serialize import CheckpointError, load, load_metadata, save
 __all__ = [
     "CNN", "MLP", "Activation", "AdamHParams", "AdamState", "CheckpointError", "Conv2D",
     "ConvTranspose2D", "CoordChannels", "Dense", "DepthToSpace", "Flatten", "GroupNorm",
-    "Layer", "LayerNorm", "Optimizer", "Reshape", "SpatialBroadcast", "SpatialSoftmax", "UpdateInfo", "Upsample2D",
+    "Layer", "LayerNorm", "Optimizer", "Reshape", "SpatialBroadcast", "SpatialSoftmax",
+    "UpdateInfo", "Upsample2D",
     "adam", "adamw", "constant", "default_decay_mask", "exponential", "layers", "load",
     "load_metadata", "optim", "param_count", "save", "serial", "serialize", "warmup_cosine",
 ]

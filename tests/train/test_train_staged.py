@@ -8,6 +8,7 @@ import json
 import jax
 import numpy as np
 import pytest
+from _train_helpers import tiny_model_config, tiny_pools
 
 from contactjax.config import Config, StagedConfig, with_overrides
 from contactjax.data.windows import gather_windows
@@ -16,8 +17,6 @@ from contactjax.nn import serialize
 from contactjax.train import staged
 from contactjax.train.latents import encode_pool, gather_latent_windows, rest_labels
 from contactjax.train.signals import StopFlag
-
-from _train_helpers import tiny_model_config, tiny_pools
 
 
 class StopAfter(StopFlag):
