@@ -64,7 +64,8 @@ METRICS: dict[str, tuple[str, str, bool]] = {
 }
 TABLE_METRICS = ("latent_err", "latent_err_rel", "latent_err_rel_contact", "latent_err_rel_free",
                  "latent_err_rel_rest_e", "gate_free", "gate_contact", "iou_m", "iou_e",
-                 "mask_ce_e", "epe_m", "epe_e", "flow_mse_e", "contact_f1", "object_pos_cm", "object_yaw_deg", "pusher_pos_cm")
+                 "mask_ce_e", "epe_m", "epe_e", "flow_mse_e", "contact_f1", "object_pos_cm",
+                 "object_yaw_deg", "pusher_pos_cm")
 PLOT_METRICS = ("latent_err_rel", "latent_err", "iou_e", "iou_m", "epe_e", "epe_m",
                 "contact_f1", "object_pos_cm", "object_yaw_deg", "pusher_pos_cm")
 SCALAR_LABELS = {

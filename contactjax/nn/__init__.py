@@ -1,8 +1,8 @@
 """contactjax.nn: layers as (init, apply) pairs, the Adam/AdamW optimizer, checkpoint files.
 
 `layers`: Dense, Conv2D, ConvTranspose2D, Upsample2D, DepthToSpace, GroupNorm, LayerNorm,
-activations, Flatten, Reshape, CoordChannels, SpatialSoftmax, SpatialBroadcast, `serial`, the `MLP` / `CNN`
-builders, initializers and `param_count`.
+activations, Flatten, Reshape, CoordChannels, SpatialSoftmax, SpatialBroadcast, `serial`, the
+`MLP` / `CNN` builders, initializers and `param_count`.
 `optim`: `adamw` / `adam` (init, update) over pytrees, schedules, clipping, decay masks.
 `serialize`: atomic, checksummed `save` / `load` of pytrees with JSON metadata.
 """
