@@ -56,12 +56,17 @@ from benchmarks._profile import profile_program, top_tables
 
 COLUMNS = ["model", "runs", "sweep", "batch", "K", "H", "hw", "recon_every", "steps_per_call",
            "fused", "trace_s", "compile_s", "step_ms", "windows_per_s", "ode_steps", "hlo_ops",
-           "hlo_ode_ops", "steps", "train_min"]
-DEFAULTS = {"small": dict(preset="quick", steps_per_call=5, repeats=3, sweep_runs=2),
-            "full": dict(preset="paper", steps_per_call=20, repeats=3, sweep_runs=0)}
+           "hlo_ode_ops", "gflop", "gflops", "of_limit", "steps", "train_min"]
+# small: the cpu preset's shapes, with "before" rows of the joint step as the code was before
+# the cpu preset (the full-resolution decoder head) beside the preset's own options.
+DEFAULTS = {"small": dict(preset="cpu", steps_per_call=5, repeats=3, sweep_runs=0, stages=True,
+                          before=("model.decoder_head=upsample",)),
+            "full": dict(preset="paper", steps_per_call=20, repeats=3, sweep_runs=0,
+                         stages=False, before=())}
 PROFILE_CALLS = 3  # traced calls per row with --profile
 RESULTS_DIR = Path(__file__).resolve().parent / "results"
 MATCH = ("model", "runs", "batch", "K", "H", "hw", "recon_every")  # a row's identity
+BEFORE = " (before)"  # the label suffix of the rows with --before's settings
 
 
 def previous_rows(rows: list[dict[str, Any]], device: str,
@@ -140,24 +145,67 @@ def synthetic_pool(key: Any, n_traj: int, config: Any) -> Any:
 
 def measure(config: Any, kind: str, steps_per_call: int, repeats: int, runs: int = 1,
             n_traj: int = 64, fuse: bool | None = None,
-            sweep_vmap: bool = False, profile: Path | None = None) -> dict[str, Any]:
-    """Compile and time the train call of `config` with the model `kind`.
+            sweep_vmap: bool = False, profile: Path | None = None,
+            label: str | None = None) -> dict[str, Any]:
+    """Compile and time the (joint, eq. 20) train call of `config` with the model `kind`.
 
     fuse: one lax.scan of steps_per_call steps per program (default: program.fuse_default(),
     i.e. on accelerators), else a one-step program run steps_per_call times (as the trainer).
     sweep_vmap: a sweep's runs vmapped into one program (True) or one single-run program called
     run after run (False, the trainer's default on one device).
     profile: trace directory root (single runs only): adds "profile", "kernel_ms", "busy_ms".
+    label: the row's "model" column (default: kind).
     """
+    import jax
+
+    from contactjax.train import trainer
+
+    cfg = config.replace(model=dataclasses.replace(config.model, kind=kind))
+    pool = jax.block_until_ready(synthetic_pool(jax.random.PRNGKey(7), n_traj, cfg))
+    row = measure_task(trainer.model_task(cfg), cfg, pool, steps_per_call, repeats, runs, fuse,
+                       sweep_vmap, profile, label or kind)
+    row.update({"K": cfg.data.K, "H": cfg.data.H, "hw": cfg.render.height,
+                "recon_every": cfg.model.recon_every})
+    return row
+
+
+def stage_rows(config: Any, steps_per_call: int, repeats: int, n_traj: int = 64,
+               fuse: bool | None = None, profile: Path | None = None) -> list[dict[str, Any]]:
+    """The staged schedule's own steps (contactjax/train/staged.py) at `config`'s shapes: the
+    autoencoder stage's (windows of H = 1, ae_batch_size) and the latent-dynamics stage's
+    (dyn_batch_size windows of cached latents, here the latents of a fresh encoder)."""
+    import jax
+
+    from contactjax.model import model
+    from contactjax.train import staged
+
+    pool = jax.block_until_ready(synthetic_pool(jax.random.PRNGKey(7), n_traj, config))
+    ae_cfg = staged.autoencoder_config(config)
+    rows = [measure_task(staged.autoencoder_task(ae_cfg), ae_cfg, pool, steps_per_call,
+                         repeats, fuse=fuse, profile=profile, label="stage 1: autoencoder")]
+    dyn_cfg = staged.dynamics_config(config)
+    params = model.init_params(jax.random.PRNGKey(0), model.ModelSpec.from_config(config))
+    lat = jax.block_until_ready(staged.cache_latents(params, config, (pool, pool))[0])
+    clf = params["dynamics"]["classifier"]
+    rows.append(measure_task(staged.dynamics_task(dyn_cfg, clf), dyn_cfg, lat, steps_per_call,
+                             repeats, fuse=fuse, profile=profile,
+                             label=f"stage 2: {config.model.kind} latent dynamics"))
+    for r, c in zip(rows, (ae_cfg, dyn_cfg), strict=True):
+        r.update({"K": c.data.K, "H": c.data.H, "hw": c.render.height,
+                  "recon_every": c.model.recon_every})
+    return rows
+
+
+def measure_task(task: Any, cfg: Any, data: Any, steps_per_call: int, repeats: int,
+                 runs: int = 1, fuse: bool | None = None, sweep_vmap: bool = False,
+                 profile: Path | None = None, label: str = "") -> dict[str, Any]:
+    """Compile and time the train call of any `train.step.Task` on on-device `data`."""
     import jax
     import jax.numpy as jnp
 
     from contactjax.train import step as program
     from contactjax.train import trainer
 
-    cfg = config.replace(model=dataclasses.replace(config.model, kind=kind))
-    pool = jax.block_until_ready(synthetic_pool(jax.random.PRNGKey(7), n_traj, cfg))
-    task = trainer.model_task(cfg)
     opt = trainer.make_optimizer(cfg.train)
     sweep = runs > 1
     cfgs = [cfg.replace(train=dataclasses.replace(cfg.train, lr=cfg.train.lr * 0.5 ** i,
@@ -169,54 +217,80 @@ def measure(config: Any, kind: str, steps_per_call: int, repeats: int, runs: int
     looped = sweep and not sweep_vmap
     if sweep and sweep_vmap:
         call = program.vmap_runs(call)
-    total = jnp.asarray(cfg.train.steps, jnp.int32)
+    total = jnp.asarray(max(cfg.train.steps, 1 << 20), jnp.int32)  # every timed step active
     jitted = jax.jit(call, donate_argnums=(0,))
     t0 = time.perf_counter()
-    lowered = jitted.lower(program.index_run(state, 0) if looped else state, pool, None, total)
+    lowered = jitted.lower(program.index_run(state, 0) if looped else state, data, None, total)
     trace_s = time.perf_counter() - t0
     t0 = time.perf_counter()
     compiled = lowered.compile()
     compile_s = time.perf_counter() - t0
+    gflop = _gflop(compiled) / inner
     try:
         module = _hlo.parse_hlo(compiled.as_text())
     except Exception:  # noqa: BLE001 - not every backend gives HLO text
         module = None
     if looped:  # as the trainer: one single-run program called for each run
         compiled = program.loop_runs(compiled, runs)
-    state, m = compiled(state, pool, None, total)  # warm-up call
+    state, m = compiled(state, data, None, total)  # warm-up call
     C.block(m)
     times, ode = [], []
     for _ in range(repeats):
         t0 = time.perf_counter()
         for _ in range(steps_per_call // inner):
-            state, m = compiled(state, pool, None, total)
+            state, m = compiled(state, data, None, total)
         m = jax.device_get(m)
         times.append(time.perf_counter() - t0)
-        ode.append(float(jax.numpy.mean(m["ode_steps"])))
+        ode.append(float(jnp.mean(m["ode_steps"])) if "ode_steps" in m else 0.0)
     step_s = statistics.median(times) / steps_per_call
     prof = {}
     if profile is not None and runs == 1:
         def run():
             nonlocal state
-            state, out = compiled(state, pool, None, total)
+            state, out = compiled(state, data, None, total)
             C.block(out)
 
-        summary = profile_program(run, compiled, profile, kind, PROFILE_CALLS,
+        summary = profile_program(run, compiled, profile, label, PROFILE_CALLS,
                                   steps_per_call=inner)
         prof = {"profile": summary, "kernel_ms": summary.get("kernel_ms"),
                 "busy_ms": summary.get("busy_ms")}
-    d = cfg.data
     return {**hlo_counts(module, statistics.median(ode), inner),
-            "model": kind, "runs": runs, "batch": d.batch_size, "K": d.K, "H": d.H,
-            "hw": cfg.render.height, "recon_every": cfg.model.recon_every,
+            "model": label, "runs": runs, "batch": task.batch_size,
             "steps_per_call": steps_per_call, "fused": fuse,
             "sweep": ("vmap" if sweep_vmap else "loop") if sweep else "-",
             "trace_s": trace_s,
             "compile_s": compile_s, "step_ms": 1e3 * step_s,
-            "windows_per_s": runs * d.batch_size / step_s, "ode_steps": statistics.median(ode),
+            "windows_per_s": runs * task.batch_size / step_s,
+            "ode_steps": statistics.median(ode), "gflop": gflop,
+            "gflops": gflop * runs / step_s if gflop == gflop else float("nan"),
             "steps": cfg.train.steps,
             "train_min": (trace_s + compile_s + cfg.train.steps * step_s) / 60.0,
             "peak_mem_gb": (C.peak_memory_bytes() or 0) / 2**30 or None, **prof}
+
+
+def _gflop(compiled: Any) -> float:
+    """XLA's flop estimate of a compiled program (GFLOP; NaN where the backend gives none).
+    It counts a while loop's body once, so a program with loops (the adaptive ODE) is
+    underestimated: read gflops as a lower bound there."""
+    try:
+        ca = compiled.cost_analysis()
+    except Exception:  # noqa: BLE001 - some backends do not implement it
+        return float("nan")
+    if isinstance(ca, list | tuple):
+        ca = ca[0] if ca else {}
+    return float((ca or {}).get("flops", float("nan"))) / 1e9
+
+
+def matmul_limit(n: int = 2048, repeats: int = 5) -> float:
+    """GFLOP/s of an n^3 float32 matmul under jit: this machine's practical limit, measured in
+    the same run as the steps it is compared with."""
+    import jax
+    import jax.numpy as jnp
+
+    a = jax.random.normal(jax.random.PRNGKey(0), (n, n), jnp.float32)
+    f = jax.jit(lambda x: x @ x)
+    r = C.time_fn(lambda: C.block(f(a)), repeats=repeats, warmup=1)
+    return 2 * n ** 3 / r["median_s"] / 1e9
 
 
 def hlo_counts(module: Any, ode_steps: float, steps_per_program: int) -> dict[str, Any]:
@@ -279,7 +353,17 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                         "matching one under benchmarks/results/; none: no comparison)")
     p.add_argument("--profile", type=Path, default=None, metavar="DIR",
                    help=f"trace {PROFILE_CALLS} calls of each single-run row into DIR and add "
-                        "per-step kernel times (GPU)")
+                        "per-step kernel (GPU) or XLA thunk (CPU) times")
+    p.add_argument("--before", dest="before", action="append", default=None,
+                   metavar="PATH=VALUE",
+                   help="settings of the code before a change (repeatable): each model's "
+                        "joint row is also measured with them, in the same run (default for "
+                        "small: model.decoder_head=upsample; 'none': no such rows)")
+    p.add_argument("--stages", choices=("auto", "yes", "no"), default="auto",
+                   help="also time the staged schedule's autoencoder and latent-dynamics "
+                        "steps (auto: for small)")
+    p.add_argument("--no-limit", action="store_true",
+                   help="skip the large matmul that measures this machine's GFLOP/s limit")
     args = p.parse_args(argv)
     import jax
 
@@ -312,10 +396,23 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     repeats = args.repeats or dflt["repeats"]
     sweep_runs = dflt["sweep_runs"] if args.sweep_runs is None else args.sweep_runs
     fuse = None if args.fuse == "auto" else args.fuse == "yes"
+    before = dflt["before"] if args.before is None else tuple(
+        b for b in args.before if b != "none")
     rows = []
     for kind in args.models.split(","):
+        if before:
+            rows.append(measure(with_overrides(cfg, before), kind, spc, repeats, fuse=fuse,
+                                profile=args.profile, label=kind + BEFORE))
+            print(C.table(rows[-1:], COLUMNS), flush=True)
         rows.append(measure(cfg, kind, spc, repeats, fuse=fuse, profile=args.profile))
         print(C.table(rows[-1:], COLUMNS), flush=True)
+    if args.stages == "yes" or (args.stages == "auto" and dflt["stages"]):
+        for r in stage_rows(cfg, spc, repeats, fuse=fuse, profile=args.profile):
+            rows.append(r)
+            print(C.table(rows[-1:], COLUMNS), flush=True)
+    limit = None if args.no_limit else matmul_limit()
+    for r in rows:
+        r["of_limit"] = r["gflops"] / limit if limit else None
     if sweep_runs > 1:
         modes = {"loop": [False], "vmap": [True], "both": [False, True]}
         for sv in modes[args.sweep_batching]:
@@ -331,13 +428,24 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                 row["speedup"] = old["step_ms"] / row["step_ms"]
                 row["prev_date"] = old["date"]
                 prev_cols = ["prev_step_ms", "speedup", "prev_date"]
+    for r in rows:  # the speed-up of each joint row over its "before" row of this run
+        base = next((b for b in rows if b["model"] == r["model"] + BEFORE), None)
+        if base is not None:
+            r["vs_before"] = base["step_ms"] / r["step_ms"]
     shapes = "experiment gpu config" if args.experiment else f"{dflt['preset']} preset"
     prof_cols = ["kernel_ms", "busy_ms"] if args.profile is not None else []
     result = C.report(f"train: fused train calls ({shapes} shapes)", rows,
-                      args.out, columns=COLUMNS + ["peak_mem_gb"] + prof_cols + prev_cols,
+                      args.out, columns=COLUMNS + ["vs_before", "peak_mem_gb"] + prof_cols
+                      + prev_cols, extra={"limit_gflops": limit},
                       notes=[
                         "synthetic pool with the preset's shapes; step_ms = median call / "
                         "steps_per_call; train_min = trace + compile + steps x step time",
+                        f"gflop: XLA's estimate per step (a while loop's body counted once: a "
+                        f"lower bound with the adaptive ODE); gflops = gflop / step time; "
+                        f"of_limit = gflops / the {limit and round(limit, 1)} GFLOP/s of a "
+                        f"2048^3 float32 matmul measured in this run",
+                        *([f"'{BEFORE.strip()}' rows: {' '.join(before)}; vs_before = their "
+                           f"step_ms / the row's"] if before else []),
                         "ode_steps grows as the latent dynamics are learnt: a trained model's "
                         "steps are slower than these (fresh-init) ones",
                         *([f"config overrides: {' '.join(args.overrides)}"]

@@ -31,6 +31,8 @@ import argparse
 import dataclasses
 import json
 import math
+import os
+import subprocess
 import sys
 import time
 from pathlib import Path
@@ -254,6 +256,28 @@ def evaluate_shipped(config: Config, out: Path, *, names: tuple[str, ...] | None
 # ---------------------------------------------------------------------------- the job
 
 
+def source_commit() -> str | None:
+    """The git commit of the package's checkout (with "+dirty" when files differ from it), or
+    None outside a git checkout: the provenance a model card records."""
+    root = Path(__file__).resolve().parents[1]
+    try:
+        head = subprocess.run(["git", "-C", str(root), "rev-parse", "HEAD"], capture_output=True,
+                              text=True, timeout=10)
+        if head.returncode != 0:
+            return None
+        dirty = subprocess.run(["git", "-C", str(root), "status", "--porcelain",
+                                "--untracked-files=no"], capture_output=True, text=True,
+                               timeout=10).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return head.stdout.strip() + ("+dirty" if dirty else "")
+
+
+def _from_cli() -> bool:
+    """Whether this process is the `contactjax` command (its argv is the job's command)."""
+    return Path(sys.argv[0]).name in ("contactjax", "__main__.py", "cli.py")
+
+
 def _model_summary(records: list[dict[str, Any]], ev: RunEvaluation) -> dict[str, Any]:
     train = [r for r in records if r.get("kind") == "train"]
     evals = [r for r in records if r.get("kind") == "eval"]
@@ -331,6 +355,8 @@ def run(config: Config, out: str | Path, *, progress: bool = True,
     summary = {"status": "finished", "message": "", "name": name or out.name,
                "report": str(out / "report.md"), "device": jax.devices()[0].device_kind,
                "jax": jax.__version__, "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
+               "command": " ".join(["contactjax", *sys.argv[1:]]) if _from_cli() else None,
+               "commit": source_commit(), "host_cpus": os.cpu_count(),
                "config": json.loads(config.to_json()), "timings_s": timings,
                "models": {k: _model_summary(records[k], evals[k]) for k in MODEL_KINDS}}
     # the shipped models see the same held-out trajectories only when the job simulated its own

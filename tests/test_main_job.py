@@ -248,3 +248,28 @@ def test_pooled_spread_of_groups_is_the_whole_sets_latent_scale():
         float(latent_scale(groups[0])), rel=1e-5)
     with pytest.raises(ValueError, match="total weight 0"):
         pooled_spread(means[:1], m2[:1], np.zeros(1))
+
+
+# ---------------------------------------------------------------------------- staged schedule
+
+
+def test_a_staged_job_trains_one_autoencoder_for_both_models(setup, tmp_path):
+    cfg, pools = setup
+    cfg = cfg.replace(train=dataclasses.replace(
+        cfg.train, schedule="staged", staged=cj.config.StagedConfig(
+            ae_steps=4, ae_batch_size=4, dyn_steps=4, dyn_batch_size=8)))
+    summary = main_job.run(cfg, tmp_path, progress=False, pools=pools)
+    assert summary["status"] == "finished"
+    ae = tmp_path / main_job.AE_DIR
+    assert ckpt.checkpoint_path(ae).is_file()
+    ae_params = ckpt.load_checkpoint(ae)[0]["params"]["autoencoder"]
+    for kind in main_job.MODEL_KINDS:
+        assert not (tmp_path / kind / "stages" / "autoencoder").exists()  # the shared one
+        assert ckpt.checkpoint_path(tmp_path / kind / "stages" / "dynamics").is_file()
+        assert {f"train {kind}: {s}" for s in ("autoencoder", "cache latents", "dynamics",
+                                               "joint")} <= set(summary["timings_s"])
+        # the joint stage started from the shared autoencoder: same tree, moved by 4 steps
+        final = ckpt.load_checkpoint(tmp_path / kind)[0]["params"]["autoencoder"]
+        assert jax.tree.structure(final) == jax.tree.structure(ae_params)
+    text = (tmp_path / "report.md").read_text()
+    assert "train residual: dynamics" in text and "train blackbox: joint" in text
