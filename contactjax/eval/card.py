@@ -22,7 +22,6 @@ from typing import Any
 
 from contactjax.config import EvalConfig
 from contactjax.eval.evaluate import evaluate_run
-from contactjax.eval.results import Variant
 from contactjax.eval.runs import LoadedRun
 from contactjax.eval.windows import DataCache, split_windows
 
