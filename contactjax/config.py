@@ -1224,14 +1224,15 @@ def _cpu() -> Config:
     # training, contactjax/train/staged.py); every size was chosen by a measured run
     # (experiments/RESULTS.md, "The cpu preset").
     return Config(
-        data=DataConfig(n_traj=256, n_frames=60, K=3, H=20, stride=2, batch_size=16,
-                        shard_traj=64, eval_traj=32),
+        data=DataConfig(n_traj=768, n_frames=60, K=3, H=20, stride=2, batch_size=16,
+                        shard_traj=64, eval_traj=64),
         render=RenderConfig(width=48, height=48, chunk=512),
-        model=ModelConfig(latent_dim=16, recon_every=4, contact_grad="stop"),
-        train=TrainConfig(schedule="staged", steps=200, lr=3e-4, warmup_steps=20,
-                          steps_per_call=25, eval_every=250, checkpoint_every=250,
-                          staged=StagedConfig(ae_steps=1500, ae_batch_size=32, ae_lr=1e-3,
-                                              dyn_steps=1500, dyn_batch_size=128,
+        model=ModelConfig(latent_dim=16, recon_every=4, contact_grad="stop",
+                          decoder_head="subpixel"),
+        train=TrainConfig(schedule="staged", steps=300, lr=3e-4, warmup_steps=20,
+                          steps_per_call=25, eval_every=500, checkpoint_every=500,
+                          staged=StagedConfig(ae_steps=4000, ae_batch_size=32, ae_lr=2e-3,
+                                              dyn_steps=1500, dyn_batch_size=64,
                                               dyn_lr=3e-3)),
     )
 

@@ -19,6 +19,9 @@ the latent dynamics on cached latents, then a short joint fine-tune on the whole
 3. **joint**: TrainConfig's own training of eq. 20 (steps, lr, DataConfig's windows) from the
    two stages' parameters, with a fresh optimizer; TrainConfig.steps = 0 ends after stage 2.
 
+Stages 1 and 2 hand on the parameters of their lowest weighted held-out loss (best.ckpt:
+early stopping on the trainer's held-out pool, which no evaluation split shares).
+
 Every stage is an ordinary run (`trainer.train_task`): progress, held-out evaluation,
 checkpoints, and an exact resume, so an interrupted staged run resumes in the stage it stopped
 in and ends bitwise equal to an uninterrupted one (the latent cache is a pure function of the
@@ -212,19 +215,28 @@ def check_sources(run_dir: Path, sources: dict[str, str]) -> None:
 
 @dataclasses.dataclass
 class _Stage:
-    """How one stage ended: its RunResult, parameters (host), wall seconds in this process."""
+    """How one stage ended: its RunResult, parameters (host), wall seconds in this process, and
+    the checkpoint file the parameters are from."""
 
     result: RunResult
     params: Any
     wall_s: float
+    source: Path
 
 
 def _run_stage(task: Task, config: Config, run_dir: Path, data: FitData, monitor: Monitor,
-               data_s: float | None = None) -> _Stage:
+               data_s: float | None = None, best: bool = False) -> _Stage:
+    """Trains one stage; with `best`, a finished stage hands on the parameters of its lowest
+    held-out loss (best.ckpt: early stopping on the trainer's held-out pool, which the
+    evaluation's simulated splits never share) instead of its last ones."""
     t0 = time.perf_counter()
     state, results = train_task(task, [config], [run_dir], data, monitor=monitor, data_s=data_s)
     raise_if_diverged(results)
-    return _Stage(results[0], to_host(state.params), time.perf_counter() - t0)
+    source = ckpt.checkpoint_path(run_dir)
+    if best and results[0].status == "finished" and ckpt.checkpoint_path(run_dir, "best").exists():
+        source = ckpt.checkpoint_path(run_dir, "best")
+        state = ckpt.load_checkpoint(run_dir, to_host(state), "best")[0]
+    return _Stage(results[0], to_host(state.params), time.perf_counter() - t0, source)
 
 
 def _announce(progress: bool, i: int, text: str) -> None:
@@ -286,7 +298,7 @@ def train_staged(config: Config, run_dir: str | Path, *, pools: tuple[Any, Any] 
     traj, t0 = eval_indices(eval_pool, ae_cfg)
     ae = _run_stage(autoencoder_task(ae_cfg), ae_cfg, ae_dir,
                     FitData(train=train_pool, eval=(eval_pool, jnp.asarray(traj),
-                                                    jnp.asarray(t0))), monitor, data_s)
+                                                    jnp.asarray(t0))), monitor, data_s, best=True)
     timings["autoencoder"] = ae.wall_s
     if ae.result.status != "finished":
         return TrainResult([ae.result], [ae.params])
@@ -296,20 +308,21 @@ def train_staged(config: Config, run_dir: str | Path, *, pools: tuple[Any, Any] 
                                                               (train_pool, eval_pool)))
     timings["cache latents"] = time.perf_counter() - t
     dyn_cfg, dyn_dir = dynamics_config(config), stages / "dynamics"
-    ae_digest = file_digest(ckpt.checkpoint_path(ae_dir))
+    ae_digest = file_digest(ae.source)
     check_sources(dyn_dir, {"autoencoder": ae_digest})
     _announce(progress, 2, f"{config.model.kind} latent dynamics on cached latents -> {dyn_dir}")
     traj, t0 = latent_eval_indices(lat_eval, dyn_cfg)
     dyn = _run_stage(dynamics_task(dyn_cfg, ae.params["dynamics"]["classifier"]), dyn_cfg,
                      dyn_dir, FitData(train=lat_train, eval=(lat_eval, jnp.asarray(traj),
-                                                             jnp.asarray(t0))), monitor)
+                                                             jnp.asarray(t0))), monitor,
+                     best=True)
     timings["dynamics"] = dyn.wall_s
     if dyn.result.status != "finished":
         return TrainResult([dyn.result], [dyn.params])
 
     params = {"autoencoder": ae.params["autoencoder"], "dynamics": dyn.params["dynamics"]}
     check_sources(run_dir, {"autoencoder": ae_digest,
-                            "dynamics": file_digest(ckpt.checkpoint_path(dyn_dir))})
+                            "dynamics": file_digest(dyn.source)})
     t = time.perf_counter()
     task = dataclasses.replace(model_task(config), init_params=lambda key: params)
     traj, t0 = eval_indices(eval_pool, config)

@@ -184,7 +184,8 @@ def test_no_joint_stage_saves_the_stages_parameters(tmp_path):
     pools = tiny_pools(cfg)
     res = staged.train_staged(cfg, tmp_path, pools=pools, progress=False)
     assert res.results[0].status == "finished"
-    dyn = serialize.load(tmp_path / "stages" / "dynamics" / "checkpoint.ckpt")[0]["params"]
+    # the dynamics stage hands on its lowest held-out loss's parameters
+    dyn = serialize.load(tmp_path / "stages" / "dynamics" / "best.ckpt")[0]["params"]
     final = serialize.load(tmp_path / "checkpoint.ckpt")[0]["params"]
     for a, b in zip(jax.tree_util.tree_leaves(dyn["dynamics"]),
                     jax.tree_util.tree_leaves(final["dynamics"]), strict=True):
