@@ -71,13 +71,9 @@ def _run_one(name: str, size: str | None, timeout: float | None, bench_dir: Path
                 "wall_s": wall}
 
 
-def run_all(only: Sequence[str] | None = None, size: str | None = None,
-            out: str | Path | None = None, timeout: float | None = None,
-            bench_dir: str | Path = HERE) -> dict[str, Any]:
-    """Runs the selected benchmarks; prints the combined report; writes JSON if `out`.
-
-    Returns:
-      {"env", "size", "results": [per-benchmark report or failure], "failed": [names]}.
+def selection(only: Sequence[str] | None, size: str | None, bench_dir: str | Path = HERE
+              ) -> list[str]:
+    """The benchmark names `run_all` runs for `only` (None: all), checked with `size`.
 
     Raises:
       ValueError: an unknown benchmark name in `only`, or a bad size.
@@ -90,6 +86,21 @@ def run_all(only: Sequence[str] | None = None, size: str | None = None,
         names = [n for n in names if n in set(only)]
     if size not in (None, "small", "full"):
         raise ValueError(f"--size={size!r} is invalid; expected 'small' or 'full'")
+    return names
+
+
+def run_all(only: Sequence[str] | None = None, size: str | None = None,
+            out: str | Path | None = None, timeout: float | None = None,
+            bench_dir: str | Path = HERE) -> dict[str, Any]:
+    """Runs the selected benchmarks; prints the combined report; writes JSON if `out`.
+
+    Returns:
+      {"env", "size", "results": [per-benchmark report or failure], "failed": [names]}.
+
+    Raises:
+      ValueError: an unknown benchmark name in `only`, or a bad size.
+    """
+    names = selection(only, size, bench_dir)
     results = [_run_one(n, size, timeout, Path(bench_dir)) for n in names]
     env = C.env()
     combined = {"env": env, "size": size or "auto", "results": results,

@@ -1,8 +1,34 @@
-"""argparse types shared by the command-line front ends: one-line errors on bad values."""
+"""What the command-line front ends share: argparse types with one-line errors on bad values,
+and the error type of the user's bad input.
+
+`UsageError` is the user's mistake (an argument, a setting, an input file): the command line
+prints its message on one line and exits with status 2. Any other exception is a bug or a
+failure of the run and keeps its traceback (exit status 1), so each command raises UsageError
+only from argument parsing, config resolution and input validation (`as_usage_errors`).
+"""
 
 from __future__ import annotations
 
 import argparse
+import contextlib
+from collections.abc import Iterator
+
+
+class UsageError(ValueError):
+    """Bad input from the user: the CLI prints the message on one line and exits with 2."""
+
+
+@contextlib.contextmanager
+def as_usage_errors(*types: type[BaseException]) -> Iterator[None]:
+    """Inside the block, `types` (default ValueError, TypeError) are the user's input errors
+    and are re-raised as `UsageError`; wrap only code that validates what the user gave."""
+    caught = types or (ValueError, TypeError)
+    try:
+        yield
+    except UsageError:
+        raise
+    except caught as e:
+        raise UsageError(str(e)) from e
 
 
 def positive_int(text: str) -> int:
@@ -27,4 +53,4 @@ def seed_int(text: str) -> int:
     return v
 
 
-__all__ = ["positive_int", "seed_int"]
+__all__ = ["UsageError", "as_usage_errors", "positive_int", "seed_int"]

@@ -16,7 +16,9 @@ CONFIG OPTIONS, the same for every command that reads a Config (one shared parse
     --set PATH=VALUE        set one config field afterwards, repeatable
                             (e.g. --set model.contact_grad=full --set data.n_traj=128)
 
-Bad arguments print one line `contactjax: error: ...` and exit with status 2; no traceback.
+The user's bad input (arguments, settings, a missing file, a corrupt checkpoint, shard or
+recording) prints one line `contactjax: error: ...` and exits with status 2. Anything else is
+a bug or a failure of the run: it keeps its traceback and exits with status 1.
 
 Every command but `bench` (which measures compile times) uses JAX's persistent compilation
 cache, so a resumed or repeated command skips most XLA compiles: in $JAX_COMPILATION_CACHE_DIR
@@ -37,27 +39,32 @@ from pathlib import Path
 import jax
 
 from contactjax import parallel
-from contactjax._args import positive_int, seed_int
+from contactjax._args import UsageError, as_usage_errors, positive_int, seed_int
 from contactjax.config import PRESETS, Config, resolve
 from contactjax.control.commands import add_control_arguments, control_command
 from contactjax.data import generate_dataset
+from contactjax.data.shards import CorruptShardError, ManifestMismatchError
 from contactjax.eval.commands import add_evaluate_arguments, evaluate_command
-from contactjax.main_job import add_run_arguments, run_command
+from contactjax.main_job import MODEL_KINDS, add_run_arguments, run_command
+from contactjax.nn.serialize import CheckpointError
 from contactjax.perception.commands import add_label_arguments, label_command
+from contactjax.perception.recording import RecordingError
+from contactjax.train import checkpoint as ckpt
 from contactjax.train.commands import add_train_arguments, train_command
+from contactjax.train.sweep import parse_sweep, run_name, sweep_configs
 
 EXIT_USAGE = 2
+# The user's input, not a bug: a bad argument or setting, a missing file, a corrupt checkpoint,
+# shard or recording. Each names what is wrong in its message.
+INPUT_ERRORS = (UsageError, FileNotFoundError, CheckpointError, CorruptShardError,
+                ManifestMismatchError, RecordingError)
 
 
 class _Parser(argparse.ArgumentParser):
     """argparse that reports errors on one line (no usage block) with exit status 2."""
 
     def error(self, message: str):
-        raise _UsageError(message)
-
-
-class _UsageError(Exception):
-    pass
+        raise UsageError(message)
 
 
 def config_options() -> argparse.ArgumentParser:
@@ -141,23 +148,73 @@ def command_config(args: argparse.Namespace) -> tuple[Config, str]:
     the command's own settings (--steps, --seed, --model, generate's sizes).
 
     Raises:
-      ValueError: one line naming the option.
+      UsageError: one line naming the option.
     """
-    cfg = resolve(args.preset, args.config, args.overrides)
-    name = args.config.stem if args.config is not None else args.preset
-    train = {k: v for k, v in (("steps", getattr(args, "steps", None)),
-                               ("seed", getattr(args, "seed", None))) if v is not None}
-    if train:
-        cfg = cfg.replace(train=dataclasses.replace(cfg.train, **train))
-    if getattr(args, "model", None) is not None:
-        cfg = cfg.replace(model=dataclasses.replace(cfg.model, kind=args.model))
-    data = {k: v for k, v in (("n_traj", getattr(args, "n_traj", None)),
-                              ("n_frames", getattr(args, "n_frames", None)),
-                              ("seed", getattr(args, "data_seed", None)),
-                              ("shard_traj", getattr(args, "chunk", None))) if v is not None}
-    if data:
-        cfg = cfg.replace(data=dataclasses.replace(cfg.data, **data))
+    with as_usage_errors():
+        cfg = resolve(args.preset, args.config, args.overrides)
+        name = args.config.stem if args.config is not None else args.preset
+        train = {k: v for k, v in (("steps", getattr(args, "steps", None)),
+                                   ("seed", getattr(args, "seed", None))) if v is not None}
+        if train:
+            cfg = cfg.replace(train=dataclasses.replace(cfg.train, **train))
+        if getattr(args, "model", None) is not None:
+            cfg = cfg.replace(model=dataclasses.replace(cfg.model, kind=args.model))
+        data = {k: v for k, v in (("n_traj", getattr(args, "n_traj", None)),
+                                  ("n_frames", getattr(args, "n_frames", None)),
+                                  ("seed", getattr(args, "data_seed", None)),
+                                  ("shard_traj", getattr(args, "chunk", None))) if v is not None}
+        if data:
+            cfg = cfg.replace(data=dataclasses.replace(cfg.data, **data))
     return cfg, name
+
+
+def _run_dirs(args: argparse.Namespace, config: Config, name: str
+              ) -> list[tuple[Path, Config]]:
+    """(run directory, its Config) of every run `train` or `run` will write, as those commands
+    place them (train_command's and run_command's defaults)."""
+    if args.command == "run":
+        out = args.out if args.out is not None else Path("runs") / name
+        return [(out / k, config.replace(model=dataclasses.replace(config.model, kind=k)))
+                for k in MODEL_KINDS]
+    out = (args.out if args.out is not None
+           else Path("runs") / f"train-{name}-{config.model.kind}")
+    if not args.sweep:
+        return [(out, config)]
+    configs = sweep_configs(config, parse_sweep(args.sweep, base_seed=config.train.seed))
+    return [(out / run_name(i), c) for i, c in enumerate(configs)]
+
+
+def check_training_input(args: argparse.Namespace, config: Config, name: str) -> None:
+    """The input checks of `train` and `run` that the trainer makes only after building its
+    data: argument combinations, the sweep, held-out trajectories, and run directories that
+    hold a checkpoint (of another configuration, or with --no-resume).
+
+    Raises:
+      UsageError: naming the option or the directory.
+    """
+    if args.command == "train":
+        if args.stream and args.data is None:
+            raise UsageError("--stream needs --data DIR")
+        if args.data is not None and not args.data.is_dir():
+            raise UsageError(f"--data: no such directory {str(args.data)!r}")
+        if args.processes is not None and not args.sweep:
+            raise UsageError("--processes needs --sweep (the runs to start)")
+    if config.data.eval_traj == 0:
+        raise UsageError("data.eval_traj=0: training needs held-out trajectories")
+    resume = not getattr(args, "no_resume", False)
+    with as_usage_errors():
+        dirs = _run_dirs(args, config, name)
+    for d, c in dirs:
+        if not ckpt.checkpoint_path(d).exists():
+            continue
+        if not resume:
+            raise UsageError(f"run_dir {d} already holds a checkpoint; resume it or choose "
+                             f"another directory")
+        old = ckpt.read_config(d) if (d / ckpt.CONFIG_FILE).exists() else None
+        if old is not None and ckpt.shapes_differ(old, c):
+            raise UsageError(f"run_dir {d} holds a run with a different configuration "
+                             f"({', '.join(ckpt.shapes_differ(old, c))}); choose another "
+                             f"directory")
 
 
 def _cmd_generate(args: argparse.Namespace, config: Config) -> int:
@@ -178,9 +235,11 @@ def _cmd_generate(args: argparse.Namespace, config: Config) -> int:
 
 def _cmd_bench(args: argparse.Namespace) -> int:
     # benchmarks/ is a sibling package, imported only for this command
-    from benchmarks.runner import run_all
+    from benchmarks.runner import run_all, selection
 
     only = [s.strip() for s in args.only.split(",") if s.strip()] if args.only else None
+    with as_usage_errors():
+        selection(only, args.size)
     result = run_all(only=only, size=args.size, out=args.out)
     return 0 if not result["failed"] else 1
 
@@ -218,18 +277,24 @@ def _dispatch(args: argparse.Namespace) -> int:
     config, name = command_config(args)
     if args.command == "generate":
         return _cmd_generate(args, config)
-    parallel.initialize(args.coordinator, args.num_processes, args.process_id)
+    with as_usage_errors(ValueError):
+        parallel.initialize(args.coordinator, args.num_processes, args.process_id)
+    check_training_input(args, config, name)
     if args.command == "train":
         return train_command(args, config, name)
     return run_command(args, config, name)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """Entry point of the `contactjax` console script; returns the exit status."""
+    """Entry point of the `contactjax` console script; returns the exit status.
+
+    The user's input errors (`INPUT_ERRORS`) print one line and return 2; any other exception
+    propagates with its traceback (the interpreter then exits with status 1).
+    """
     try:
         return _dispatch(build_parser().parse_args(argv))
-    except (_UsageError, ValueError, TypeError, OSError) as e:
-        print(f"contactjax: error: {e}", file=sys.stderr)
+    except INPUT_ERRORS as e:
+        print(f"contactjax: error: {' '.join(str(e).split())}", file=sys.stderr)
         return EXIT_USAGE
     except KeyboardInterrupt:
         print("contactjax: interrupted", file=sys.stderr)

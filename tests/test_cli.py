@@ -100,3 +100,60 @@ def test_compile_cache_dir_keeps_a_configured_cache_and_can_be_turned_off():
     assert compile_cache_dir({"CONTACTJAX_COMPILE_CACHE": "/x/cache"}, "/jax/own") is None
     for off in ("off", "OFF", "0", "none"):
         assert compile_cache_dir({"CONTACTJAX_COMPILE_CACHE": off}, None) is None
+
+
+# ---------------------------------------------------------------------------- usage vs bugs
+
+
+@pytest.mark.parametrize("bug", [ValueError("a bug deep inside"), TypeError("a bug deep inside"),
+                                 PermissionError("a bug deep inside")])
+def test_an_error_inside_a_command_keeps_its_traceback(monkeypatch, tmp_path, bug):
+    # issue 32: every ValueError, TypeError and OSError used to print as a usage error (exit 2)
+    def generate_dataset(*args, **kwargs):
+        raise bug
+
+    monkeypatch.setattr(cli, "generate_dataset", generate_dataset)
+    with pytest.raises(type(bug), match="a bug deep inside"):
+        cli.main(["generate", "--preset", "quick", "--out", str(tmp_path / "d")])
+
+
+def test_a_bug_exits_with_status_1_and_a_traceback(tmp_path):
+    import subprocess
+    import sys
+
+    code = ("import sys; import contactjax.cli as c\n"
+            "def boom(*a, **k): raise ValueError('a bug deep inside')\n"
+            "c.generate_dataset = boom\n"
+            f"sys.exit(c.main(['generate', '--preset', 'quick', '--out', {str(tmp_path)!r}]))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         timeout=120)
+    assert out.returncode == 1
+    assert "Traceback" in out.stderr and "ValueError: a bug deep inside" in out.stderr
+    assert "usage" not in out.stderr and "contactjax: error" not in out.stderr
+
+
+def test_a_corrupt_checkpoint_is_the_users_input_and_named(tmp_path, capsys):
+    run = tmp_path / "run"
+    run.mkdir()
+    CFG.save(run / "config.json")
+    (run / "checkpoint.ckpt").write_bytes(b"not a checkpoint")
+    err = _one_line_error(capsys, ["evaluate", str(run), "--out", str(tmp_path / "ev"),
+                                   "--no-progress"])
+    assert str(run / "checkpoint.ckpt") in err
+    assert str(tmp_path / "gone") in _one_line_error(
+        capsys, ["evaluate", str(tmp_path / "gone"), "--no-progress"])
+
+
+def test_a_run_directory_of_another_config_is_refused_before_training(tmp_path, capsys):
+    run = tmp_path / "run"
+    run.mkdir()
+    CFG.save(run / "config.json")
+    (run / "checkpoint.ckpt").write_bytes(b"x")
+    err = _one_line_error(capsys, ["train", "--preset", "quick", "--out", str(run)])
+    assert "holds a run with a different configuration" in err
+    err = _one_line_error(capsys, ["train", "--config", str(run / "config.json"), "--out",
+                                   str(run), "--no-resume"])
+    assert "already holds a checkpoint" in err
+    err = _one_line_error(capsys, ["train", "--preset", "quick", "--set", "data.eval_traj=0"])
+    assert "eval_traj=0" in err
+

@@ -36,7 +36,7 @@ import jax
 import numpy as np
 from tqdm.auto import tqdm
 
-from contactjax._args import positive_int, seed_int
+from contactjax._args import UsageError, as_usage_errors, positive_int, seed_int
 from contactjax._files import atomic_write_text
 from contactjax.config import (
     PLANNERS,
@@ -229,7 +229,7 @@ def _check_setup_file(d: Path, record: dict) -> None:
     if f.is_file():
         old = json.loads(f.read_text())
         if old != json.loads(json.dumps(record)):
-            raise ValueError(f"--out: {d} holds episodes of other settings ({f}); use another "
+            raise UsageError(f"--out: {d} holds episodes of other settings ({f}); use another "
                              "--out or remove that directory")
     else:
         d.mkdir(parents=True, exist_ok=True)
@@ -292,23 +292,32 @@ def collect(out: Path) -> list[dict]:
 
 
 def control_command(args: argparse.Namespace) -> int:
-    """Runs `contactjax control`; returns 0 (ValueError for bad arguments: the CLI prints it)."""
-    if not args.run and not args.model:
-        raise ValueError("give --run RUN (a trained model) and/or --model oracle|none|random")
-    planner, task_over, batch, gifs = _settings(args)
-    if args.overrides and args.run:
-        raise ValueError("--set changes the environment of --model only; with --run the "
-                         "environment is the run's (its config.json)")
-    fallback = with_overrides(preset(args.preset), args.overrides)
-    learned = [_load_learned(r, args.checkpoint) for r in args.run]
-    names = [n for _, _, n in learned]
-    if len(set(names)) != len(names):
-        raise ValueError(f"--run: two runs share a name {names}; give distinct directories")
-    env_config = _env_config([c for _, c, _ in learned], fallback)
-    setups = _setups(args, learned, task_over)
-    if not setups:
-        raise ValueError(f"--planner {','.join(args.planner)}: the oracle runs the sampling "
-                         "planners only (cem, mppi): nothing to run")
+    """Runs `contactjax control`; returns 0.
+
+    Raises:
+      UsageError: bad arguments or settings, runs that cannot be loaded or do not share one
+        environment, an --out of other settings (the CLI prints one line).
+    """
+    # everything up to the first episode checks what the user gave
+    with as_usage_errors():
+        if not args.run and not args.model:
+            raise ValueError("give --run RUN (a trained model) and/or --model "
+                             "oracle|none|random")
+        planner, task_over, batch, gifs = _settings(args)
+        if args.overrides and args.run:
+            raise ValueError("--set changes the environment of --model only; with --run the "
+                             "environment is the run's (its config.json)")
+        fallback = with_overrides(preset(args.preset), args.overrides)
+        learned = [_load_learned(r, args.checkpoint) for r in args.run]
+        names = [n for _, _, n in learned]
+        if len(set(names)) != len(names):
+            raise ValueError(f"--run: two runs share a name {names}; give distinct "
+                             f"directories")
+        env_config = _env_config([c for _, c, _ in learned], fallback)
+        setups = _setups(args, learned, task_over)
+        if not setups:
+            raise ValueError(f"--planner {','.join(args.planner)}: the oracle runs the "
+                             "sampling planners only (cem, mppi): nothing to run")
     env = envlib.make_env(env_config)
     models = {n: m for m, _, n in learned}
     total = sum(s.task.episodes for s in setups)

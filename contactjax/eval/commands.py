@@ -16,6 +16,7 @@ import argparse
 import json
 from pathlib import Path
 
+from contactjax._args import as_usage_errors
 from contactjax.config import BASELINE_KINDS, EvalConfig, OODConfig
 from contactjax.eval.evaluate import evaluate_runs, expand_run_dirs
 
@@ -114,9 +115,10 @@ def evaluate_command(args: argparse.Namespace) -> int:
       0 on success (targets that fail are reported, not an error).
 
     Raises:
-      ValueError / FileNotFoundError: bad settings or run directories (the CLI prints one line).
+      UsageError / FileNotFoundError: bad settings or run directories (the CLI prints one line).
     """
-    ecfg = eval_config_from_args(args)
+    with as_usage_errors():
+        ecfg = eval_config_from_args(args)
     dirs = expand_run_dirs(args.run_dirs)
     out = args.out if args.out is not None else Path(args.run_dirs[0]) / "evaluation"
     paths = evaluate_runs(dirs, ecfg, out, progress=not args.no_progress,

@@ -17,7 +17,7 @@ import json
 import sys
 from pathlib import Path
 
-from contactjax._args import positive_int, seed_int
+from contactjax._args import UsageError, as_usage_errors, positive_int, seed_int
 from contactjax.config import (
     DEPTH_NOISE_PRESETS,
     PerceptionConfig,
@@ -31,6 +31,10 @@ from contactjax.perception.recording import RecordingError
 from contactjax.perception.relabel import label_recording, relabel_dataset
 
 EXIT_OK, EXIT_USAGE = 0, 2
+# What the user gave is wrong (each names the file or option); anything else is a bug and keeps
+# its traceback.
+INPUT_ERRORS = (UsageError, RecordingError, CorruptShardError, ManifestMismatchError,
+                FileNotFoundError)
 
 
 def add_label_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
@@ -79,7 +83,8 @@ def perception_config(noise: str, overrides: list[str]) -> PerceptionConfig:
 
 
 def label_command(args: argparse.Namespace) -> int:
-    """`contactjax label`; returns the exit status (2 with one line on stderr on bad input)."""
+    """`contactjax label`; returns the exit status (2 with one line on stderr on bad input;
+    other errors propagate with their traceback)."""
     def fail(msg: str) -> int:
         print(f"contactjax label: error: {msg}", file=sys.stderr)
         return EXIT_USAGE
@@ -88,7 +93,8 @@ def label_command(args: argparse.Namespace) -> int:
         return fail("give either RECORDING or --from-dataset SIM_DATASET")
     progress = None if args.no_progress else (lambda line: print(line, flush=True))
     try:
-        pcfg = perception_config(args.noise, args.overrides)
+        with as_usage_errors():
+            pcfg = perception_config(args.noise, args.overrides)
         if args.from_dataset is not None:
             m = relabel_dataset(args.from_dataset, args.out, pcfg, depth_noise_preset(args.noise),
                                 seed=args.seed, resume=not args.no_resume, progress=progress)
@@ -99,8 +105,7 @@ def label_command(args: argparse.Namespace) -> int:
             m = label_recording(args.recording, args.out, pcfg, eval_episodes=args.eval_episodes,
                                 shard_traj=args.shard_traj, resume=not args.no_resume,
                                 progress=progress)
-    except (RecordingError, CorruptShardError, ManifestMismatchError, FileNotFoundError,
-            ValueError, TypeError) as e:
+    except INPUT_ERRORS as e:
         return fail(str(e))
     icp = [e["icp"] for e in m["shards"].values()]
     pairs = sum(s["pairs"] for s in icp)

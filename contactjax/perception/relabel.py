@@ -20,6 +20,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from contactjax._args import UsageError
 from contactjax.config import (
     Config,
     DataConfig,
@@ -179,13 +180,13 @@ def relabel_dataset(src_dir: str | Path, out_dir: str | Path, pcfg: PerceptionCo
     """
     src_dir, out_dir = Path(src_dir), Path(out_dir)
     if src_dir.resolve() == out_dir.resolve():
-        raise ValueError(f"--out: must differ from the source dataset {str(src_dir)!r}")
+        raise UsageError(f"--out: must differ from the source dataset {str(src_dir)!r}")
     src = sh.load_manifest(src_dir)
     if src is None:
         raise FileNotFoundError(f"{src_dir / sh.MANIFEST}: no dataset manifest here")
     config = from_dict(Config, src["config"])
     if len(config.sim.objects) != 1:
-        raise ValueError(f"{src_dir}: perception labels track one object; this dataset's "
+        raise UsageError(f"{src_dir}: perception labels track one object; this dataset's "
                          f"scene has {len(config.sim.objects)}")
     if not resume and (out_dir / sh.MANIFEST).exists():
         (out_dir / sh.MANIFEST).unlink()
@@ -284,7 +285,7 @@ def label_recording(rec_dir: str | Path, out_dir: str | Path, pcfg: PerceptionCo
     n = len(rec.episodes)
     n_eval = (n // 8 or (1 if n >= 2 else 0)) if eval_episodes is None else eval_episodes
     if not 0 <= n_eval < n:
-        raise ValueError(f"eval_episodes={eval_episodes!r}: expected 0 <= value < {n} episodes")
+        raise UsageError(f"eval_episodes={eval_episodes!r}: expected 0 <= value < {n} episodes")
     first = rec.episode(0)
     t = first["depth"].shape[0]
     config = recording_config(rec, t, n - n_eval, n_eval, shard_traj)
