@@ -16,8 +16,13 @@ All functions are pure, work under jax.jit / vmap / grad, and check shapes at tr
 
 __version__ = "0.1.0"
 
-from contactjax.config import Config, preset
-from contactjax.model.api import (
+# First, before any module imports MJX: its notice that the optional Warp backend is absent.
+from contactjax._mjx_import import import_quietly
+
+import_quietly("mujoco.mjx")
+
+from contactjax.config import Config, preset  # noqa: E402
+from contactjax.model.api import (  # noqa: E402
     Decoded,
     Model,
     Prediction,
@@ -34,7 +39,7 @@ from contactjax.model.api import (
     shipped_models,
     split_state,
 )
-from contactjax.ode import ODESolveError
+from contactjax.ode import ODESolveError  # noqa: E402
 
 __all__ = [
     "Config", "Decoded", "Model", "ODESolveError", "Prediction", "Rollout", "__version__",

@@ -157,3 +157,32 @@ def test_a_run_directory_of_another_config_is_refused_before_training(tmp_path, 
     err = _one_line_error(capsys, ["train", "--preset", "quick", "--set", "data.eval_traj=0"])
     assert "eval_traj=0" in err
 
+
+# ---------------------------------------------------------------------------- MJX's warp notice
+
+
+def test_no_command_prints_mjx_s_warp_notice():
+    import subprocess
+    import sys
+
+    out = subprocess.run([sys.executable, "-m", "contactjax", "label", "--help"],
+                         capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0 and "--from-dataset" in out.stdout
+    assert "Failed to import" not in out.stdout + out.stderr
+
+
+def test_import_quietly_drops_only_the_warp_absent_notice(tmp_path, monkeypatch, capsys):
+    from contactjax._mjx_import import import_quietly
+
+    (tmp_path / "fake_mjx_a.py").write_text(
+        "print(\"Failed to import warp: No module named 'warp'\")\n"
+        "print(\"Failed to import mujoco_warp: No module named 'warp'\")\n"
+        "print('Failed to import warp: libcuda.so.1: cannot open shared object file')\n")
+    (tmp_path / "fake_mjx_b.py").write_text("print('before the error')\nimport not_a_module\n")
+    monkeypatch.syspath_prepend(str(tmp_path))
+    import_quietly("fake_mjx_a")
+    assert capsys.readouterr().out == ("Failed to import warp: libcuda.so.1: cannot open "
+                                       "shared object file\n")
+    with pytest.raises(ModuleNotFoundError, match="not_a_module"):
+        import_quietly("fake_mjx_b")
+    assert capsys.readouterr().out == "before the error\n"

@@ -9,7 +9,7 @@ import pytest
 
 PKG = Path(__file__).resolve().parents[1] / "contactjax"
 # Shared by every stage; they import only each other.
-SHARED = ("_args", "_types", "_files", "config", "nn", "ode", "parallel")
+SHARED = ("_args", "_types", "_files", "_mjx_import", "config", "nn", "ode", "parallel")
 # The data path, in order: a stage imports only from itself, earlier stages and SHARED.
 STAGES = ("sim", "render", "data", "perception", "model", "train", "eval", "control")
 # Above the data path: the public API, the main job, the command line.
