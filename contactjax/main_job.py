@@ -194,10 +194,11 @@ def scale_note(config: Config, evals: dict[str, RunEvaluation]) -> str | None:
         f"{res['horizon_s'][-1]:.2f} s is {ratio:.3f}x the residual model's, from one seed and "
         "one data set, with no interval; and at this size the learned dynamics predict no "
         "better than holding the latent still (experiments/RESULTS.md, the CPU representation "
-        "ablation). The paper preset (`contactjax run "
-        "--preset paper`, about 40 minutes on one GPU) is the scale of the results there; the "
-        "models shipped with the package, when there are any, are evaluated on this run's "
-        "held-out trajectories in `shipped/report.md`."])
+        "ablation). The paper preset (`contactjax run --preset paper`) is the scale of the "
+        "results there; what its recorded run took and measured is in benchmarks/RESULTS.md "
+        "(\"The main job on the paper preset\", 2026-12-13). The models shipped with the "
+        "package, when there are any, are evaluated on this run's held-out trajectories in "
+        "`shipped/report.md`."])
 
 
 def evaluate_shipped(config: Config, out: Path, *, names: tuple[str, ...] | None = None,

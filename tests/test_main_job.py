@@ -104,6 +104,31 @@ def test_a_small_runs_report_says_what_it_can_and_cannot_show(uninterrupted):
     assert main_job.scale_note(cj.preset("paper"), {}) is None  # the paper preset's size
 
 
+def test_the_scale_note_states_only_what_the_run_computed_or_cites(uninterrupted):
+    # issue 32: the note wrote a fixed "about 40 minutes on one GPU" into every report
+    import re
+
+    out, _ = uninterrupted
+    note = (out / "report.md").read_text().split("## What this run can and cannot show")[1]
+    note = note.split("\n\nCells are the mean over seeds")[0]  # the evaluation's text follows
+    on_disk = json.loads((out / "summary.json").read_text())
+    cfg, models = on_disk["config"], on_disk["models"]
+    res, bb = models["residual"]["evaluation"], models["blackbox"]["evaluation"]
+    computed = {str(cfg["train"]["steps"]), str(cfg["data"]["n_traj"]),
+                str(cfg["render"]["height"]), str(cfg["render"]["width"]),
+                f"{res['iou_m'][0]:.2f}", f"{res['iou_e'][0]:.2f}", f"{res['horizon_s'][-1]:.2f}",
+                f"{bb['relative_rollout_error'][-1] / res['relative_rollout_error'][-1]:.3f}"}
+    # a cited result is named by its file, section and date, and that section exists
+    cites = re.findall(r"benchmarks/RESULTS\.md \(\"([^\"]+)\", (\d{4}-\d\d-\d\d)\)", note)
+    assert cites
+    results = (Path(__file__).resolve().parents[1] / "benchmarks" / "RESULTS.md").read_text()
+    for title, date in cites:
+        assert any(title in h and date in h for h in re.findall(r"^#+ .*$", results, re.M)), title
+    rest = re.sub(r"\(\"[^\"]+\", \d{4}-\d\d-\d\d\)|t_0", "", note)
+    numbers = set(re.findall(r"\d+(?:\.\d+)?", rest))
+    assert numbers <= computed, numbers - computed
+
+
 def test_shipped_models_are_evaluated_at_their_own_image_size(setup, tmp_path, monkeypatch):
     cfg, _ = setup
     big = cfg.replace(render=dataclasses.replace(cfg.render, width=24, height=24))
