@@ -91,11 +91,28 @@ def test_checkpoint_of_the_model_before_the_options_loads_and_computes_the_same(
                        jax.tree_util.tree_flatten_with_path(t)[0]}
     assert paths(stored["params"]) == paths(model.params)
     expected = np.load(GOLDEN / "expected.npz")
-    x = np.asarray(cj.encode(model, _golden_frames(model)))
-    np.testing.assert_array_equal(x, expected["x"])
+    frames = _golden_frames(model)
+    x = np.asarray(cj.encode(model, frames))
+    _assert_float32_close(x, expected["x"])
     dec = cj.decode(model, x)
-    np.testing.assert_array_equal(np.asarray(dec.mask_m), expected["mask_m"])
-    np.testing.assert_array_equal(np.asarray(dec.flow_e), expected["flow_e"])
+    _assert_float32_close(np.asarray(dec.mask_m), expected["mask_m"])
+    _assert_float32_close(np.asarray(dec.flow_e), expected["flow_e"])
+    # the tolerance still tells models apart: one weight moved by 1e-4 fails it
+    nudged = dataclasses.replace(model, params=jax.tree_util.tree_map_with_path(
+        lambda path, a: a.at[0, 0].add(1e-4) if jax.tree_util.keystr(path) ==
+        "['autoencoder']['encoder']['out']['w']" else a, model.params))
+    with pytest.raises(AssertionError):
+        _assert_float32_close(np.asarray(cj.encode(nudged, frames)), expected["x"])
+
+
+def _assert_float32_close(actual: np.ndarray, expected: np.ndarray) -> None:
+    """Equal up to float32 rounding. The saved outputs came from another machine's XLA code,
+    which may sum in another order or fuse differently: each op rounds to half an ulp, so two
+    correct programs differ by a few ulps of the array's largest value per layer (another
+    CPU differed by 8.6e-8 = 2 ulps of |x| <= 0.33, issue 32). 64 ulps of the largest value
+    leave a margin of 30x that over this model's 5 layers."""
+    tol = 64 * np.finfo(np.float32).eps * float(np.abs(expected).max())
+    np.testing.assert_allclose(actual, expected, rtol=0, atol=tol)
 
 
 def test_default_param_tree_written_out():

@@ -41,10 +41,12 @@ def test_each_process_trains_the_run_the_sweep_program_trains(both):
         assert r.run_dir == root / "procs" / f"run_{i:03d}"
         assert ckpt.read_config(r.run_dir) == configs[i]
         state, _ = ckpt.load_checkpoint(r.run_dir)
-        # on CPU a child's run is bitwise the in-process sweep's run
+        # the same run: a child is another process, whose XLA code may round differently
+        # in the last bits (issue 32), and 4 Adam steps keep such differences at float32
+        # rounding; a different run (another seed, data or step count) is off by far more
         for a, b in zip(jax.tree_util.tree_leaves(state["params"]),
                         jax.tree_util.tree_leaves(swept.params[i]), strict=True):
-            np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+            np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-6)
         assert _last_step(r.run_dir) == 4
         assert (r.run_dir / LOG_FILE).exists()
 
