@@ -71,6 +71,7 @@ def record_chunk(key: PRNGKey, config: Config, n: int) -> dict[str, Array]:
         "flow_e": fr.flow_e_px_per_s * dt,
         "contact": traj.contact,
         "contact_true": traj.contact_true,
+        "ft": jnp.concatenate([traj.force, traj.torque], axis=-1),
         "visible": jnp.any(fr.mask_e, axis=(-2, -1)),
         "ctrl": traj.ctrl,
         "time": jnp.broadcast_to(jnp.asarray(traj.time, jnp.float32), (n, t)),

@@ -24,11 +24,13 @@ from contactjax.config import Config, to_dict
 from contactjax.data import shards as sh
 from contactjax.data.device import (
     VISIBLE_WARN_BELOW,
+    _scenes,
     record_chunk_jit,
     split_keys,
     visible_fraction,
 )
 from contactjax.data.preview import write_preview
+from contactjax.render.camera import camera_to_dict
 
 _PACKAGES = ("contactjax", "jax", "jaxlib", "mujoco", "mujoco-mjx", "numpy", "trimesh")
 
@@ -52,11 +54,27 @@ def plan(config: Config) -> dict[str, dict[str, int]]:
 
 
 def _new_manifest(config: Config) -> dict[str, Any]:
+    _, rscene = _scenes(config)
     return {"format": sh.FORMAT, "format_version": sh.FORMAT_VERSION,
             "identity": sh.dataset_identity(config), "config": to_dict(config),
             "packages": package_versions(), "device": jax.devices()[0].device_kind,
             "dt": config.sim.frame_dt, "splits": plan(config), "shards": {}, "fields": {},
+            # the rendering camera, as a recording gives it (perception/recording.py)
+            "camera": camera_to_dict(rscene.camera), "contact_truth": sh.TRUTH_SIMULATOR,
             "complete": False, "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
+
+
+def shard_stats(rec: dict[str, Any], n_frames: int) -> dict[str, Any]:
+    """A shard's manifest counts: trajectories kept and excluded, their frames, the frames
+    with a visible object, and (only where contact_true is known) the frames where the
+    contact label equals the geometric contact."""
+    ok = np.asarray(rec["status"]) == 0
+    frames = int(ok.sum()) * n_frames
+    agree = sh.contact_agreement(np.asarray(rec["contact"])[ok],
+                                 np.asarray(rec["contact_true"])[ok])
+    return {"n_ok": int(ok.sum()), "n_excluded": int((~ok).sum()), "frames": frames,
+            "visible_frames": round(visible_fraction(np.asarray(rec["mask_e"])[ok]) * frames),
+            "contact_agree_frames": None if agree is None else agree[0]}
 
 
 def _entry_ok(out_dir: Path, entry: dict[str, Any]) -> bool:
@@ -128,11 +146,8 @@ def generate_dataset(config: Config, out_dir: str | Path, *, preview: bool = Fal
         rec = {k: np.asarray(v)[:n] for k, v in rec.items()}
         name = sh.shard_name(split, c)
         entry = sh.write_shard(out_dir / name, rec)
-        ok = rec["status"] == 0
-        frames = int(ok.sum()) * d.n_frames
         entry.update(split=split, index=c, traj_start=c * d.shard_traj,
-                     n_ok=int(ok.sum()), n_excluded=int((~ok).sum()), frames=frames,
-                     visible_frames=round(visible_fraction(rec["mask_e"][ok]) * frames))
+                     **shard_stats(rec, d.n_frames))
         manifest["shards"][name] = entry
         manifest["fields"] = {k: {"dtype": str(v.dtype), "shape": [None, *v.shape[1:]]}
                               for k, v in rec.items()}
@@ -165,16 +180,23 @@ def _bar(progress: bool, total: int, initial: int):
 
 
 def manifest_summary(manifest: dict[str, Any]) -> dict[str, Any]:
+    """Per split: trajectories, kept and excluded ones, the fraction of frames with a visible
+    object, and the fraction whose contact label equals the geometric contact (None, "n/a",
+    where the dataset has no geometric truth: a recording)."""
     out: dict[str, Any] = {}
+    truth = sh.has_contact_truth(manifest)
     for split in manifest["splits"]:
         es = [e for e in manifest["shards"].values() if e["split"] == split]
         n_ok = sum(e["n_ok"] for e in es)
         frames = sum(e["frames"] for e in es)
+        agree = [e.get("contact_agree_frames") for e in es]
+        known = truth and frames > 0 and all(a is not None for a in agree)
         out[f"{split}_counts"] = {
             "n_traj": sum(e["n_traj"] for e in es), "n_ok": n_ok,
             "n_excluded": sum(e["n_excluded"] for e in es),
             "visible_fraction": (sum(e["visible_frames"] for e in es) / frames) if frames
-            else 0.0}
+            else 0.0,
+            "contact_agreement": sum(agree) / frames if known else None}
     return out
 
 
@@ -195,4 +217,4 @@ def _warn(manifest: dict[str, Any]) -> None:
                       f"camera pose and field of view", UserWarning, stacklevel=3)
 
 
-__all__ = ["generate_dataset", "plan"]
+__all__ = ["generate_dataset", "manifest_summary", "plan", "shard_stats"]

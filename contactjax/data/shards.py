@@ -28,9 +28,15 @@ from contactjax.config import Config, DataConfig, SimConfig, from_dict, to_dict
 from contactjax.data.windows import RGB_SCALE, Batch, Pool, all_windows, frame_offsets, start_range
 
 FORMAT = "contactjax-shards"
-FORMAT_VERSION = 1
+# 2: the F/T sensor's readings ("ft"), contact_true marked unknown where no simulator gave it,
+# the camera in the manifest (version 1 datasets: regenerate them)
+FORMAT_VERSION = 2
 MANIFEST = "manifest.json"
 SPLITS = ("train", "eval")
+# contact_true where no simulator gave the geometric contact (a user's recording)
+CONTACT_UNKNOWN = 255
+# The manifest's "contact_truth": where contact_true comes from.
+TRUTH_SIMULATOR, TRUTH_ABSENT = "simulator", "absent"
 
 # Per-trajectory record fields and their stored dtypes; the leading axes are [n, T].
 RECORD_DTYPES: dict[str, str] = {
@@ -40,8 +46,11 @@ RECORD_DTYPES: dict[str, str] = {
     "mask_e": "uint8",
     "flow_m": "float16",  # [n, T, H, W, 2] pixels per frame interval
     "flow_e": "float16",
-    "contact": "uint8",  # [n, T] the label
-    "contact_true": "uint8",  # [n, T] geometric finger-object contact
+    "contact": "uint8",  # [n, T] the label (an F/T threshold rule: simulator or perception)
+    # [n, T] geometric finger-object contact from the simulator; CONTACT_UNKNOWN where there is
+    # none (a recording: manifest "contact_truth" is TRUTH_ABSENT)
+    "contact_true": "uint8",
+    "ft": "float32",  # [n, T, 6] finger F/T sensor: force (N), torque (N m), its site frame
     "visible": "uint8",  # [n, T] an object is visible in the frame
     "ctrl": "float32",  # [n, T, 5] held on [t, t + 1)
     "time": "float32",  # [n, T] seconds
@@ -85,7 +94,8 @@ def check_identity(manifest: Mapping[str, Any], config: Config, where: Path) -> 
     if manifest.get("format") != FORMAT or manifest.get("format_version") != FORMAT_VERSION:
         raise ManifestMismatchError(
             f"{where}: not a {FORMAT} v{FORMAT_VERSION} manifest (format="
-            f"{manifest.get('format')!r}, version={manifest.get('format_version')!r})")
+            f"{manifest.get('format')!r}, version={manifest.get('format_version')!r}); a "
+            f"dataset of another version is generated or labelled again, into a new directory")
     want = dataset_identity(config)
     have = _with_defaults(manifest.get("identity"))
     if have != want:
@@ -115,6 +125,28 @@ def _diff(a: Any, b: Any, prefix: str = "") -> list[str]:
             out += _diff(a.get(k, "<missing>"), b.get(k, "<missing>"), f"{prefix}{k}.")
         return out
     return [] if a == b else [f"{prefix[:-1]}: {a!r} vs {b!r}"]
+
+
+# ---------------------------------------------------------------------------- contact truth
+
+
+def has_contact_truth(manifest: Mapping[str, Any]) -> bool:
+    """Whether a dataset's contact_true holds the simulator's geometric contact (False for a
+    recording's labels, whose contact_true is CONTACT_UNKNOWN)."""
+    return manifest.get("contact_truth") == TRUTH_SIMULATOR
+
+
+def contact_agreement(contact: Any, contact_true: Any) -> tuple[int, int] | None:
+    """(frames where the label equals the geometric contact, frames), or None where the truth
+    is unknown: a metric against truth is not reported for a dataset without it.
+
+    Args:
+      contact, contact_true: [...] uint8 or bool (contact_true may hold CONTACT_UNKNOWN).
+    """
+    truth = np.asarray(contact_true)
+    if truth.size and np.any(truth == CONTACT_UNKNOWN):
+        return None
+    return int((np.asarray(contact).astype(bool) == truth.astype(bool)).sum()), int(truth.size)
 
 
 # ---------------------------------------------------------------------------- atomic files
@@ -420,7 +452,9 @@ def open_dataset(out_dir: str | Path, config: Config, split: str = "train") -> D
     return DiskDataset(out_dir, config, split)
 
 
-__all__ = ["CorruptShardError", "DiskDataset", "ManifestMismatchError", "RECORD_DTYPES",
-           "check_identity", "dataset_identity", "load_manifest", "open_dataset",
+__all__ = ["CONTACT_UNKNOWN", "CorruptShardError", "DiskDataset", "FORMAT_VERSION",
+           "ManifestMismatchError", "RECORD_DTYPES", "TRUTH_ABSENT", "TRUTH_SIMULATOR",
+           "check_identity", "contact_agreement", "dataset_identity", "has_contact_truth",
+           "load_manifest", "open_dataset",
            "pool_from_record", "read_shard", "save_manifest", "shard_name",
            "windows_from_record", "write_shard"]

@@ -111,9 +111,13 @@ def label_command(args: argparse.Namespace) -> int:
     pairs = sum(s["pairs"] for s in icp)
     conv = sum(s["converged"] for s in icp)
     c = m["train_counts"]
+    agree = c.get("contact_agreement")
+    truth = ("n/a (no geometric contact in a recording)" if agree is None
+             else f"{agree:.1%} of frames")
     print(f"wrote {c['n_traj']} training + {m['eval_counts']['n_traj']} held-out trajectories "
           f"to {args.out}; object visible in {c['visible_fraction']:.1%} of frames; ICP "
-          f"converged on {conv} of {pairs} frame pairs")
+          f"converged on {conv} of {pairs} frame pairs; contact label = geometric contact: "
+          f"{truth}")
     return EXIT_OK
 
 

@@ -10,7 +10,12 @@ rendered manipulator surface by more than `manip_tol_m` shows the occluder, not 
 (a pixel without a depth return keeps the rendered label).
 
 Joint states are the pusher's (x, y, z, yaw, finger) in `sim.scene.ACTUATORS` order: metres for
-the slides, radians for the hinges, their velocities in m/s and rad/s.
+the slides, radians for the hinges, their velocities in m/s and rad/s. They are joint
+coordinates, not world coordinates: x, y, z move the pusher body's origin (the centre of its
+box) from its reference position (0, 0, `sim.scene.PUSHER_HEIGHT`) = (0, 0, 0.17) m along the
+world axes, yaw turns it about the world z axis, and the finger's hinge turns about the
+pusher's y axis with 0 hanging straight down (a positive angle swings the tip towards the
+pusher's -x). `pusher_joints` converts a world pose to them.
 """
 
 from __future__ import annotations
@@ -26,7 +31,7 @@ from mujoco import mjx
 from contactjax._types import Array
 from contactjax.perception.pointcloud import depth_to_points, table_with_roles
 from contactjax.render.labels import FrameState, RenderScene, render_frame
-from contactjax.sim.scene import N_CTRL, Role, Scene
+from contactjax.sim.scene import N_CTRL, PUSHER_HEIGHT, Role, Scene
 
 N_JOINTS = N_CTRL  # x, y, z, yaw, finger
 FAR_Z = 10.0  # m: objects parked this high cannot touch the manipulator (contact.py)
@@ -60,6 +65,25 @@ jax.tree_util.register_dataclass(
     meta_fields=["qpos_adr", "dof_adr", "root_ids", "finger_body", "finger_site"])
 
 
+def joint_addresses(scene: Scene) -> tuple[np.ndarray, np.ndarray]:
+    """(qpos addresses [5], dof addresses [5]) of the x, y, z, yaw, finger joints."""
+    m = scene.model
+    adr = np.concatenate([scene.pusher_qpos_adr, [scene.finger_qpos_adr]]).astype(int)
+    dof = np.array([int(m.jnt_dofadr[np.flatnonzero(np.asarray(m.jnt_qposadr) == a)[0]])
+                    for a in adr])
+    return adr, dof
+
+
+def pusher_joints(position_m: Array, yaw_rad: Array, finger_rad: Array) -> Array:
+    """The joint positions [..., 5] of a pusher whose body origin (its box's centre) is at the
+    world point `position_m` [..., 3], turned by `yaw_rad` [...] about the world z axis, with
+    the finger's hinge at `finger_rad` [...] (see the module docstring)."""
+    p = jnp.asarray(position_m)
+    offset = jnp.asarray([0.0, 0.0, PUSHER_HEIGHT], p.dtype)
+    return jnp.concatenate([p - offset, jnp.asarray(yaw_rad, p.dtype)[..., None],
+                            jnp.asarray(finger_rad, p.dtype)[..., None]], axis=-1)
+
+
 def make_rig(scene: Scene, rscene: RenderScene) -> ManipulatorRig:
     """The `ManipulatorRig` of a pusher scene and its full RenderScene.
 
@@ -68,11 +92,8 @@ def make_rig(scene: Scene, rscene: RenderScene) -> ManipulatorRig:
     """
     m = scene.model
     mx = mjx.put_model(m)
-    jnt = [int(a) for a in scene.pusher_qpos_adr] + [int(scene.finger_qpos_adr)]
-    dofs = []
-    for a in jnt:
-        j = int(np.flatnonzero(np.asarray(m.jnt_qposadr) == a)[0])
-        dofs.append(int(m.jnt_dofadr[j]))
+    adr, dof = joint_addresses(scene)
+    jnt, dofs = adr.tolist(), dof.tolist()
     table = table_with_roles(rscene.table, (int(Role.MANIPULATOR),))
     far = np.array(m.qpos0, np.float64)
     for i, a in enumerate(scene.object_qpos_adr):
@@ -180,4 +201,5 @@ def joint_velocities(joint_qpos: Array, dt: float) -> Array:
 
 
 __all__ = ["Kinematics", "ManipulatorRig", "ManipulatorView", "N_JOINTS", "forward_kinematics",
-           "joint_velocities", "make_rig", "manipulator_view"]
+           "joint_addresses", "joint_velocities", "make_rig", "manipulator_view",
+           "pusher_joints"]

@@ -4,7 +4,15 @@ Both write the checksummed shards and manifest of `contactjax generate` (data/sh
 shard at a time, each recorded in the manifest only once it is complete, so an interrupted run
 resumes: shards in the manifest that verify are kept, the rest are redone. The manifest's
 "labels" entry records where the labels came from and the perception and noise settings; a
-resumed run with other settings is refused (ManifestMismatchError), as datasets are not mixed.
+resumed run with other settings, or (a recording) of other files, is refused
+(ManifestMismatchError), as datasets are not mixed.
+
+Contact: in both, `contact` is the perceived label, the F/T threshold rule of
+perception/contact.py on the stored F/T readings and the joint states. `contact_true`, the
+geometric finger-object contact, exists only where a simulator gave it: a relabelled dataset
+carries its source's, a recording's is `shards.CONTACT_UNKNOWN`, and the manifest's
+"contact_truth" says which ("simulator" or "absent"); agreement with the truth is reported
+only where there is truth.
 """
 
 from __future__ import annotations
@@ -31,10 +39,10 @@ from contactjax.config import (
     to_dict,
 )
 from contactjax.data import shards as sh
-from contactjax.data.generate import manifest_summary, package_versions
+from contactjax.data.generate import manifest_summary, package_versions, shard_stats
 from contactjax.perception import icp as icp_mod
 from contactjax.perception.contact import contact_from_ft, fd_acceleration, free_acceleration
-from contactjax.perception.manipulator import ManipulatorRig, make_rig
+from contactjax.perception.manipulator import ManipulatorRig, joint_addresses, make_rig
 from contactjax.perception.noise import noisy_depths
 from contactjax.perception.pipeline import (
     Labeler,
@@ -43,7 +51,14 @@ from contactjax.perception.pipeline import (
     make_labeler,
 )
 from contactjax.perception.pointcloud import prescan_from_depths, render_prescan_depth
-from contactjax.perception.recording import CONFIG, Recording, RecordingError, open_recording
+from contactjax.perception.recording import (
+    CONFIG,
+    Recording,
+    RecordingError,
+    open_recording,
+    recording_digest,
+)
+from contactjax.render.camera import camera_to_dict
 from contactjax.render.labels import make_render_scene
 from contactjax.sim.scene import build_scene
 
@@ -57,14 +72,6 @@ def _scene(config: Config, camera=None):
     if camera is not None:
         rscene = dataclasses.replace(rscene, camera=camera)
     return scene, rscene
-
-
-def joint_addresses(scene) -> tuple[np.ndarray, np.ndarray]:
-    """(qpos addresses, dof addresses) of the x, y, z, yaw, finger joints."""
-    m = scene.model
-    adr = np.concatenate([scene.pusher_qpos_adr, [scene.finger_qpos_adr]]).astype(int)
-    dof = np.array([int(m.jnt_dofadr[np.flatnonzero(m.jnt_qposadr == a)[0]]) for a in adr])
-    return adr, dof
 
 
 def _label_fields(pl: PerceptionLabels) -> dict[str, np.ndarray]:
@@ -82,9 +89,23 @@ def _icp_stats(pl: PerceptionLabels) -> dict[str, Any]:
 
 def _start(out_dir: Path, identity_config: Config, labels: dict[str, Any], base: dict[str, Any]
            ) -> dict[str, Any]:
-    """The manifest to fill: a fresh one, or the old one's verified shards (same settings)."""
-    out_dir.mkdir(parents=True, exist_ok=True)
+    """The manifest to fill: a fresh one, or the old one's verified shards (same settings and,
+    for a recording, the same files: labels["source_sha256"])."""
     old = sh.load_manifest(out_dir)
+    if old is not None:
+        sh.check_identity(old, identity_config, out_dir / sh.MANIFEST)
+        was = old.get("labels", {})
+        if was.get("settings") != labels["settings"]:
+            raise sh.ManifestMismatchError(
+                f"{out_dir / sh.MANIFEST}: holds labels made with other settings "
+                f"({was.get('settings')!r}); use another directory")
+        if was.get("source_sha256") != labels.get("source_sha256"):
+            raise sh.ManifestMismatchError(
+                f"{out_dir / sh.MANIFEST}: holds the labels of another recording (from "
+                f"{was.get('source')!r}, whose files had sha256 {was.get('source_sha256')}; "
+                f"{labels['source']!r} has {labels.get('source_sha256')}); use another "
+                f"directory or --no-resume")
+    out_dir.mkdir(parents=True, exist_ok=True)
     manifest = {"format": sh.FORMAT, "format_version": sh.FORMAT_VERSION,
                 "identity": sh.dataset_identity(identity_config),
                 "config": to_dict(identity_config), "packages": package_versions(),
@@ -92,11 +113,6 @@ def _start(out_dir: Path, identity_config: Config, labels: dict[str, Any], base:
                 "complete": False, "labels": labels,
                 "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), **base}
     if old is not None:
-        sh.check_identity(old, identity_config, out_dir / sh.MANIFEST)
-        if old.get("labels", {}).get("settings") != labels["settings"]:
-            raise sh.ManifestMismatchError(
-                f"{out_dir / sh.MANIFEST}: holds labels made with other settings "
-                f"({old.get('labels', {}).get('settings')!r}); use another directory")
         for name, e in old.get("shards", {}).items():
             try:
                 sh.read_shard(out_dir / e["file"], e)
@@ -120,12 +136,8 @@ def _write(out_dir: Path, manifest: dict[str, Any], jobs: Iterable[tuple[str, in
         t0 = time.perf_counter()
         rec, stats = make()
         entry = sh.write_shard(out_dir / name, rec)
-        ok = np.asarray(rec["status"]) == 0
-        frames = int(ok.sum()) * int(np.shape(rec["mask_e"])[1])
-        vis = np.asarray(rec["visible"])[ok]
-        entry.update(split=split, index=index, traj_start=start, n_ok=int(ok.sum()),
-                     n_excluded=int((~ok).sum()), frames=frames,
-                     visible_frames=int(vis.sum()), icp=stats)
+        entry.update(split=split, index=index, traj_start=start,
+                     **shard_stats(rec, int(np.shape(rec["mask_e"])[1])), icp=stats)
         manifest["shards"][name] = entry
         manifest["fields"] = {k: {"dtype": str(np.asarray(v).dtype),
                                   "shape": [None, *np.shape(v)[1:]]} for k, v in rec.items()}
@@ -159,9 +171,11 @@ def relabel_dataset(src_dir: str | Path, out_dir: str | Path, pcfg: PerceptionCo
 
     Masks and flows are recomputed by the perception pipeline from each shard's depth (with
     `noise` added, and stored noisy, as a real sensor's would be) and the manipulator's joint
-    states (qpos/qvel of its joints); the analytic masks and flows are not read. Everything else
-    (rgb, controls, the F/T contact label, simulator state) is carried over, and the source's
-    dataset identity is kept, so the same Config trains on either dataset.
+    states (qpos/qvel of its joints); the analytic masks and flows are not read. The contact
+    label is recomputed from the stored F/T readings and joint states (perception/contact.py,
+    as for a recording); the simulator's geometric contact stays in contact_true, so the two
+    can be compared. Everything else (rgb, controls, F/T, simulator state) is carried over, and
+    the source's dataset identity is kept, so the same Config trains on either dataset.
 
     Args:
       src_dir: a dataset written by `generate_dataset`; out_dir: where to write (not src_dir).
@@ -176,7 +190,7 @@ def relabel_dataset(src_dir: str | Path, out_dir: str | Path, pcfg: PerceptionCo
     Raises:
       FileNotFoundError / ManifestMismatchError / CorruptShardError: a missing, mismatched
         or corrupt source or output.
-      ValueError: out_dir is src_dir, or the source has more than one object.
+      UsageError: out_dir is src_dir, or the source has more than one object.
     """
     src_dir, out_dir = Path(src_dir), Path(out_dir)
     if src_dir.resolve() == out_dir.resolve():
@@ -185,6 +199,7 @@ def relabel_dataset(src_dir: str | Path, out_dir: str | Path, pcfg: PerceptionCo
     if src is None:
         raise FileNotFoundError(f"{src_dir / sh.MANIFEST}: no dataset manifest here")
     config = from_dict(Config, src["config"])
+    sh.check_identity(src, config, src_dir / sh.MANIFEST)
     if len(config.sim.objects) != 1:
         raise UsageError(f"{src_dir}: perception labels track one object; this dataset's "
                          f"scene has {len(config.sim.objects)}")
@@ -193,13 +208,16 @@ def relabel_dataset(src_dir: str | Path, out_dir: str | Path, pcfg: PerceptionCo
     settings = {"perception": to_dict(pcfg), "noise": to_dict(noise), "seed": seed}
     manifest = _start(out_dir, config, {"source": str(src_dir), "kind": "relabelled",
                                         "settings": settings},
-                      {"dt": src["dt"], "splits": src["splits"]})
+                      {"dt": src["dt"], "splits": src["splits"], "camera": src["camera"],
+                       "contact_truth": src.get("contact_truth", sh.TRUTH_ABSENT)})
     scene, rscene = _scene(config)
     key = jax.random.key(seed)
     prescan = simulated_prescan(jax.random.fold_in(key, 0), rscene, scene.model, noise,
                                 pcfg.prescan_frames)
-    lab = make_labeler(make_rig(scene, rscene), prescan, pcfg, config.sim.frame_dt)
+    rig = make_rig(scene, rscene)
+    lab = make_labeler(rig, prescan, pcfg, config.sim.frame_dt)
     adr, dof = joint_addresses(scene)
+    mass = float(scene.model.body_mass[scene.finger_body])
     entries = sorted(src["shards"].values(), key=lambda e: (e["split"], e["index"]))
 
     def job(e: dict[str, Any], k: int):
@@ -207,9 +225,11 @@ def relabel_dataset(src_dir: str | Path, out_dir: str | Path, pcfg: PerceptionCo
             rec = sh.read_shard(src_dir / e["file"], e)
             depth = noisy_depths(jax.random.fold_in(key, 1 + k), noise, rec["depth"],
                                  rscene.camera.fy)
-            pl = label_trajectories(lab, depth, rec["qpos"][..., adr], rec["qvel"][..., dof])
+            joints, vel = rec["qpos"][..., adr], rec["qvel"][..., dof]
+            pl = label_trajectories(lab, depth, joints, vel)
             out = dict(rec)
-            out.update(_label_fields(pl), depth=np.asarray(depth))
+            out.update(_label_fields(pl), depth=np.asarray(depth),
+                       contact=_contact(lab, pl, rig, rec["ft"], joints, vel, rec["ctrl"], mass))
             return out, _icp_stats(pl)
         return e["split"], e["index"], e["traj_start"], make
 
@@ -243,28 +263,39 @@ def _episode_record(ep: dict[str, np.ndarray], nq: int, nv: int, nbody: int,
     qvel = np.full((t, nv), np.nan, np.float32)
     qpos[:, adr] = ep["joints"]
     qvel[:, dof] = ep["joint_vel"]
-    return {"rgb": ep["rgb"], "depth": ep["depth"], "ctrl": ep["ctrl"],
+    return {"rgb": ep["rgb"], "depth": ep["depth"], "ctrl": ep["ctrl"], "ft": ep["ft"],
             "time": np.arange(t, dtype=np.float32) * dt, "qpos": qpos, "qvel": qvel,
             "xpos": np.full((t, nbody, 3), np.nan, np.float32),
             "xquat": np.full((t, nbody, 4), np.nan, np.float32)}
 
 
+# the finger's acceleration without contact, [N, T] frames at once (one compile per shape)
+_free_accelerations = jax.jit(jax.vmap(jax.vmap(free_acceleration, in_axes=(None, 0, 0, 0)),
+                                       in_axes=(None, 0, 0, 0)))
+
+
 def _contact(lab: Labeler, pl: PerceptionLabels, rig: ManipulatorRig, ft, joints, vel, ctrl,
              mass: float) -> np.ndarray:
+    """[N, T] uint8 contact labels from F/T [N, T, 6] and joint states (perception/contact.py)."""
     cfg = lab.cfg
     if cfg.contact_accel == "model":
-        acc = jax.jit(jax.vmap(jax.vmap(lambda q, v, u: free_acceleration(rig, q, v, u))))(
-            joints, vel, ctrl)
+        f32 = lambda a: jnp.asarray(a, jnp.float32)  # noqa: E731
+        acc = _free_accelerations(rig, f32(joints), f32(vel), f32(ctrl))
     else:
         acc = fd_acceleration(pl.finger_com_vel, lab.frame_dt)
-    return np.asarray(contact_from_ft(ft[..., :3], pl.site_xmat, acc, mass,
-                                      cfg.contact_threshold_n))
+    return np.asarray(contact_from_ft(jnp.asarray(ft, jnp.float32)[..., :3], pl.site_xmat, acc,
+                                      mass, cfg.contact_threshold_n)).astype(np.uint8)
 
 
 def label_recording(rec_dir: str | Path, out_dir: str | Path, pcfg: PerceptionConfig, *,
                     eval_episodes: int | None = None, shard_traj: int = 16, resume: bool = True,
                     progress: ProgressFn | None = None) -> dict[str, Any]:
     """Labels a user's recording (recording.py's format) into a training dataset.
+
+    The whole recording is read and checked before anything is written to `out_dir`. A rerun
+    into a directory of this recording's labels resumes them; labels of another recording
+    there (files with another sha256, `recording_digest`) are refused, or redone from scratch
+    with `resume=False`.
 
     Args:
       rec_dir: the recording directory; out_dir: the dataset directory to write.
@@ -279,6 +310,8 @@ def label_recording(rec_dir: str | Path, out_dir: str | Path, pcfg: PerceptionCo
 
     Raises:
       RecordingError: naming a missing or malformed file of the recording.
+      ManifestMismatchError: out_dir holds labels of other settings or another recording.
+      UsageError: a bad eval_episodes.
     """
     rec = open_recording(rec_dir)
     out_dir = Path(out_dir)
@@ -286,46 +319,43 @@ def label_recording(rec_dir: str | Path, out_dir: str | Path, pcfg: PerceptionCo
     n_eval = (n // 8 or (1 if n >= 2 else 0)) if eval_episodes is None else eval_episodes
     if not 0 <= n_eval < n:
         raise UsageError(f"eval_episodes={eval_episodes!r}: expected 0 <= value < {n} episodes")
-    first = rec.episode(0)
-    t = first["depth"].shape[0]
+    prescan_depths = rec.prescan_depths()
+    t = rec.frames_per_episode()  # every episode read and checked before anything is written
     config = recording_config(rec, t, n - n_eval, n_eval, shard_traj)
+    digest = recording_digest(rec)
     scene, rscene = _scene(config, rec.camera)
-    prescan = prescan_from_depths(rec.camera, rec.prescan_depths())
+    prescan = prescan_from_depths(rec.camera, prescan_depths)
     rig = make_rig(scene, rscene)
     lab = make_labeler(rig, prescan, pcfg, rec.frame_dt)
     adr, dof = joint_addresses(scene)
     m = scene.model
     mass = float(m.body_mass[scene.finger_body])
-    settings = {"perception": to_dict(pcfg), "camera": {
-        k: np.asarray(getattr(rec.camera, k)).tolist() for k in ("rot", "trans", "fx", "fy",
-                                                                 "cx", "cy")}}
+    camera = camera_to_dict(rec.camera)
+    settings = {"perception": to_dict(pcfg),
+                "camera": {k: camera[k] for k in ("rot", "trans", "fx", "fy", "cx", "cy")}}
     splits = {"train": {"n_traj": n - n_eval, "n_shards": math.ceil((n - n_eval) / shard_traj)},
               "eval": {"n_traj": n_eval, "n_shards": math.ceil(n_eval / shard_traj)}}
     if not resume and (out_dir / sh.MANIFEST).exists():
         (out_dir / sh.MANIFEST).unlink()
     manifest = _start(out_dir, config, {"source": str(rec.path), "kind": "recording",
-                                        "settings": settings},
-                      {"dt": rec.frame_dt, "splits": splits})
+                                        "source_sha256": digest, "settings": settings},
+                      {"dt": rec.frame_dt, "splits": splits, "camera": camera,
+                       "contact_truth": sh.TRUTH_ABSENT})
     config.save(out_dir / CONFIG)
 
     def job(split: str, index: int, episodes: list[int]):
         def make():
-            eps = []
-            for i in episodes:
-                ep = first if i == 0 else rec.episode(i)
-                if ep["depth"].shape[0] != t:
-                    raise RecordingError(f"{rec.path / rec.episodes[i]}: {ep['depth'].shape[0]}"
-                                         f" frames; every episode needs {t} (as episode 0)")
-                eps.append(ep)
+            eps = [rec.episode(i) for i in episodes]
             stack = lambda k: np.stack([e[k] for e in eps])  # noqa: E731
             pl = label_trajectories(lab, stack("depth"), stack("joints"), stack("joint_vel"))
             c = _contact(lab, pl, rig, stack("ft"), stack("joints"), stack("joint_vel"),
                          stack("ctrl"), mass)
             recd = {k: np.stack([v[k] for v in (
                 _episode_record(e, m.nq, m.nv, m.nbody, adr, dof, rec.frame_dt)
-                for e in eps)]) for k in ("rgb", "depth", "ctrl", "time", "qpos", "qvel", "xpos",
-                                          "xquat")}
-            recd.update(_label_fields(pl), contact=c, contact_true=c,
+                for e in eps)]) for k in ("rgb", "depth", "ctrl", "ft", "time", "qpos", "qvel",
+                                          "xpos", "xquat")}
+            recd.update(_label_fields(pl), contact=c,
+                        contact_true=np.full(c.shape, sh.CONTACT_UNKNOWN, np.uint8),
                         status=np.zeros(len(eps), np.int32))
             return recd, _icp_stats(pl)
         return split, index, index * shard_traj, make
@@ -338,5 +368,5 @@ def label_recording(rec_dir: str | Path, out_dir: str | Path, pcfg: PerceptionCo
     return _write(out_dir, manifest, jobs, progress)
 
 
-__all__ = ["joint_addresses", "label_recording", "recording_config", "relabel_dataset",
+__all__ = ["label_recording", "recording_config", "relabel_dataset",
            "simulated_prescan"]

@@ -52,13 +52,13 @@ from contactjax.config import (
 from contactjax.perception import icp as icp_mod
 from contactjax.perception.contact import contact_from_ft, fd_acceleration, free_acceleration
 from contactjax.perception.flow import Motion, apply, identity_motion, object_flow
-from contactjax.perception.manipulator import make_rig
+from contactjax.perception.manipulator import joint_addresses, make_rig
 from contactjax.perception.noise import noisy_depths
 from contactjax.perception.pipeline import PerceptionLabels, label_trajectories, make_labeler
 from contactjax.perception.pointcloud import (
     depth_to_points,
 )
-from contactjax.perception.relabel import joint_addresses, simulated_prescan
+from contactjax.perception.relabel import simulated_prescan
 from contactjax.render.labels import make_render_scene, render_trajectories
 from contactjax.sim.rollout import simulate
 from contactjax.sim.scene import build_scene
@@ -150,8 +150,9 @@ def compare(pl: PerceptionLabels, truth: dict[str, np.ndarray], ok_traj: np.ndar
       pl: the perception labels [N, T].
       truth: analytic "mask_m", "mask_e" [N, T, H, W] bool, "flow_e" [N, T, H, W, 2] px per
         frame, object body "xpos" [N, T, 3] and "xquat" [N, T, 4], "contact" (the simulator's
-        label), "contact_true" (geometric), "contact_model" and "contact_fd" (F/T labels
-        computed here) [N, T] bool.
+        label), "contact_true" (geometric, or None where there is none: the contact
+        metrics are then "n/a"), "contact_model" and "contact_fd" (F/T labels computed
+        here) [N, T] bool.
       ok_traj: [N] bool, trajectories the simulator did not flag.
 
     Returns:
@@ -164,8 +165,9 @@ def compare(pl: PerceptionLabels, truth: dict[str, np.ndarray], ok_traj: np.ndar
     epe = np.linalg.norm(fe_p - fe_t, axis=-1)
     common = me_t & me_p
     vis = np.asarray(truth["mask_e"]).any(axis=(-2, -1))
-    geo = np.asarray(truth["contact_true"])[ok]
-    agree = {k: float((np.asarray(truth[k])[ok] == geo).mean())
+    # agreement with the geometric contact only where there is one (none: "n/a")
+    geo = None if truth.get("contact_true") is None else np.asarray(truth["contact_true"])[ok]
+    agree = {k: "n/a" if geo is None else float((np.asarray(truth[k])[ok] == geo).mean())
              for k in ("contact", "contact_model", "contact_fd")}
     return {
         "mask_iou": _iou(me_p, me_t), "manip_iou": _iou(mm_p, mm_t),
@@ -174,7 +176,7 @@ def compare(pl: PerceptionLabels, truth: dict[str, np.ndarray], ok_traj: np.ndar
         "flow_mean_px": float(np.linalg.norm(fe_t, axis=-1)[me_t].mean()) if me_t.any()
         else float("nan"),
         **_pose_errors(pl, truth["xpos"], truth["xquat"], vis, ok),
-        "contact_agree": agree, "contact_rate": float(geo.mean()),
+        "contact_agree": agree, "contact_rate": "n/a" if geo is None else float(geo.mean()),
         "object_px_max": int(np.asarray(pl.n_points)[ok].max()),
         "object_px_true_max": int(me_t.sum(axis=(-2, -1)).max()),
         "n_traj": int(ok.sum()), "frames": int(ok.sum() * me_t.shape[1]),

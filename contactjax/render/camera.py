@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -179,6 +180,16 @@ def projection_jacobian(cam: Camera, p_world: Array) -> Array:
     return j_cam @ cam.rot
 
 
+def camera_to_dict(cam: Camera) -> dict[str, Any]:
+    """The camera as JSON-ready numbers, the keys of a recording's "camera" entry
+    (perception/recording.py) and of a dataset manifest's: width, height, fx, fy, cx, cy in
+    pixels, rot [3][3] and trans [3] world-to-camera in OpenCV axes (p_c = rot p + trans)."""
+    return {"width": int(cam.width), "height": int(cam.height),
+            **{k: float(getattr(cam, k)) for k in ("fx", "fy", "cx", "cy")},
+            "rot": np.asarray(cam.rot, np.float64).tolist(),
+            "trans": np.asarray(cam.trans, np.float64).tolist()}
+
+
 def pixel_centres(width: int, height: int) -> Array:
     """[H, W, 2] (u, v) of every pixel centre: (j + 0.5, i + 0.5)."""
     u = jnp.arange(width, dtype=jnp.float32) + 0.5
@@ -187,5 +198,5 @@ def pixel_centres(width: int, height: int) -> Array:
     return jnp.stack([uu, vv], axis=-1)
 
 
-__all__ = ["Camera", "backproject", "camera_from_model", "camera_from_pose", "pixel_centres",
-           "project", "projection_jacobian", "to_camera"]
+__all__ = ["Camera", "backproject", "camera_from_model", "camera_from_pose", "camera_to_dict",
+           "pixel_centres", "project", "projection_jacobian", "to_camera"]

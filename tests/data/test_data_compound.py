@@ -77,3 +77,33 @@ def test_identity_written_before_the_shape_fields_still_matches(tmp_path):
     broken = {**manifest, "identity": {**old, "sim": {"objects": "nonsense"}}}
     with pytest.raises(shards.ManifestMismatchError, match=r"differences.*sim\."):
         shards.check_identity(broken, cfg, tmp_path)
+
+
+def test_the_shards_ft_readings_give_the_contact_label_without_the_simulator(t_dataset):
+    # issue 32: simulated shards carry the F/T sensor, so a dataset can become a recording
+    # without simulating again; the label made from the stored readings and joints alone
+    # (perception/contact.py) must match the simulator's geometric contact
+    import jax
+
+    from contactjax.perception.contact import contact_from_ft, free_acceleration
+    from contactjax.perception.manipulator import forward_kinematics, joint_addresses, make_rig
+    from contactjax.render.labels import make_render_scene
+
+    out, cfg = t_dataset
+    rec = shards.open_dataset(out, cfg).read(0)
+    ok = rec["status"] == 0
+    scene = build_scene(cfg.sim)
+    rig = make_rig(scene, make_render_scene(scene.model, scene.geoms, scene.camera_name,
+                                            cfg.render))
+    adr, dof = joint_addresses(scene)
+    q, v, u = rec["qpos"][ok][..., adr], rec["qvel"][ok][..., dof], rec["ctrl"][ok]
+    def frame(q, v, u):
+        return free_acceleration(rig, q, v, u), forward_kinematics(rig, q, v).site_xmat
+
+    acc, site_xmat = jax.jit(jax.vmap(jax.vmap(frame)))(q, v, u)
+    assert rec["ft"].shape == (16, cfg.data.n_frames, 6)
+    c = np.asarray(contact_from_ft(rec["ft"][ok][..., :3], site_xmat, acc,
+                                   float(scene.model.body_mass[scene.finger_body]),
+                                   cfg.sim.contact_threshold))
+    truth = rec["contact_true"][ok].astype(bool)
+    assert 0.1 < truth.mean() < 0.9 and np.mean(c == truth) >= 0.95, np.mean(c == truth)

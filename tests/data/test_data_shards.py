@@ -37,8 +37,16 @@ def test_manifest_records_every_shard_with_its_checksum(dataset):
     for name, e in manifest["shards"].items():
         payload = (out / name).read_bytes()
         assert e["sha256"] == hashlib.sha256(payload).hexdigest() and e["bytes"] == len(payload)
+    # the label's agreement with the geometric contact, over the kept trajectories' frames
+    recs = [shards.read_shard(out / e["file"], e) for e in manifest["shards"].values()
+            if e["split"] == "train"]
+    ok = np.concatenate([r["status"] for r in recs]) == 0
+    same = np.concatenate([r["contact"] == r["contact_true"] for r in recs])[ok]
+    assert 0.2 < same.mean() < 0.8  # the fakes draw the two independently
     assert manifest["train_counts"] == {"n_traj": 5, "n_ok": 3, "n_excluded": 2,
-                                        "visible_fraction": pytest.approx(1.0)}
+                                        "visible_fraction": pytest.approx(1.0),
+                                        "contact_agreement": pytest.approx(same.mean())}
+    assert manifest["contact_truth"] == shards.TRUTH_SIMULATOR
     assert manifest["fields"]["rgb"] == {"dtype": "uint8", "shape": [None, 12, 8, 8, 3]}
     assert manifest["fields"]["flow_e"]["dtype"] == "float16"
     assert manifest["config"]["data"]["n_traj"] == 5

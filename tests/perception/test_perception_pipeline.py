@@ -191,3 +191,7 @@ def test_compare_metrics_match_a_direct_computation(made, labels):
         1000 * np.linalg.norm(moved - x[1:], axis=-1).mean(), rel=1e-4)
     assert out["contact_agree"] == {"contact": 1.0, "contact_model": 1.0, "contact_fd": 0.0}
     assert out["pairs"] == T - 1 and out["icp_status"]["converged"] == T - 1
+    # issue 32: without a geometric contact (a recording's) nothing is scored against one
+    none = compare(pl, {**truth, "contact_true": None}, np.array([True]))
+    assert none["contact_agree"] == {"contact": "n/a", "contact_model": "n/a", "contact_fd": "n/a"}
+    assert none["contact_rate"] == "n/a" and none["mask_iou"] == out["mask_iou"]

@@ -12,10 +12,19 @@ import pytest
 from contactjax.cli import main
 from contactjax.config import Config, DepthNoiseConfig, PerceptionConfig
 from contactjax.data import generate_dataset
-from contactjax.data.shards import DiskDataset, ManifestMismatchError, load_manifest
+from contactjax.data.shards import (
+    CONTACT_UNKNOWN,
+    TRUTH_ABSENT,
+    TRUTH_SIMULATOR,
+    DiskDataset,
+    ManifestMismatchError,
+    contact_agreement,
+    load_manifest,
+)
 from contactjax.perception.pointcloud import render_prescan_depth
 from contactjax.perception.recording import (
     RecordingError,
+    dataset_to_recording,
     open_recording,
     write_recording,
 )
@@ -94,14 +103,20 @@ def _copy(src: Path, dst: Path) -> Path:
     (lambda r: (r / "recording.json").write_text("{"), r"recording.json: not valid JSON"),
     (lambda r: (r / "ep000" / "depth.npy").unlink(), r"ep000/depth.npy: missing"),
     (lambda r: np.save(r / "ep000" / "joints.npy", np.zeros((5, 4))),
-     r"ep000/joints.npy: expected shape \[5, 5\], got \[5, 4\]"),
+     r"ep000/joints.npy: expected shape \[\?, 5\], got \[5, 4\]"),
     (lambda r: np.save(r / "ep000" / "ft.npy", np.full((5, 6), np.nan)),
      r"ep000/ft.npy: has non-finite values"),
     (lambda r: np.save(r / "prescan" / "depth.npy", np.zeros((1, 8, 8))),
      r"prescan/depth.npy: expected shape \[\?, 64, 64\]"),
     (lambda r: (r / "recording.json").write_text(json.dumps(
-        {**json.loads((r / "recording.json").read_text()), "camera": {"fx": 1}})),
-     r"recording.json: 'camera' needs the fields"),
+        {**json.loads((r / "recording.json").read_text()), "camera": {
+            k: v for k, v in json.loads((r / "recording.json").read_text())["camera"].items()
+            if k != "fx"}})),
+     r"recording.json: 'camera' misses the field 'fx'$"),
+    (lambda r: np.save(r / "ep000" / "rgb.npy", np.load(r / "ep000" / "rgb.npy")[:4]),
+     r"ep000/rgb.npy: 4 frames, but .*ep000/depth.npy has 5"),
+    (lambda r: np.save(r / "ep001" / "ft.npy", np.zeros((6, 6))),
+     r"ep001/ft.npy: 6 frames, but .*ep001/depth.npy has 5"),
 ])
 def test_bad_recordings_give_one_line_errors_naming_the_file(recording, tmp_path, damage, match,
                                                              capsys):
@@ -110,10 +125,14 @@ def test_bad_recordings_give_one_line_errors_naming_the_file(recording, tmp_path
     with pytest.raises(RecordingError, match=match):
         r = open_recording(rec)
         r.prescan_depths()
-        r.episode(0)
+        r.frames_per_episode()
     assert main(["label", str(rec), "--out", str(tmp_path / "out"), "--no-progress"]) == 2
     err = capsys.readouterr().err.strip()
     assert err.startswith("contactjax label: error:") and "\n" not in err
+    assert "joints.npy" not in err or "joints.npy" in match  # the file at fault, no other
+    # the whole recording is checked before anything is written (issue 32: config.json and a
+    # partial manifest were left in --out)
+    assert not (tmp_path / "out").exists()
 
 
 def test_label_arguments_errors(recording, tmp_path, capsys):
@@ -140,6 +159,7 @@ def _record(made):
             "mask_e": one(fr.mask_e), "flow_m": one(fr.flow_m_px_per_s) * DT,
             "flow_e": one(fr.flow_e_px_per_s) * DT, "contact": np.zeros((1, t), bool),
             "contact_true": np.zeros((1, t), bool), "visible": np.ones((1, t), bool),
+            "ft": np.concatenate([made.force, np.zeros_like(made.force)], -1)[None],
             "ctrl": np.zeros((1, t, 5)), "time": one(np.arange(t) * DT), "qpos": one(made.qpos),
             "qvel": one(made.qvel), "xpos": np.zeros((1, t, nb, 3)),
             "xquat": np.zeros((1, t, nb, 4)), "status": np.zeros(1, np.int32)}
@@ -156,6 +176,13 @@ def test_from_dataset_relabels_from_depth_and_keeps_the_identity(made, tmp_path,
     assert (me & mt).sum() / (me | mt).sum() > 0.97
     assert not np.array_equal(rec["flow_e"], truth["flow_e"])  # recomputed, not copied
     np.testing.assert_array_equal(rec["rgb"], truth["rgb"])
+    # the contact label is perceived from the F/T readings; the simulator's truth is kept
+    # beside it, and agreement with it is reported since there is truth
+    m = load_manifest(out)
+    assert m["contact_truth"] == TRUTH_SIMULATOR
+    np.testing.assert_array_equal(rec["contact_true"], truth["contact_true"])
+    assert m["train_counts"]["contact_agreement"] == 1.0
+    assert "contact label = geometric contact: 100.0% of frames" in capsys.readouterr().out
     # the analytic labels are not read: damaging them changes nothing
     src2 = tmp_path / "sim_damaged"
 
@@ -177,3 +204,82 @@ def test_from_dataset_relabels_from_depth_and_keeps_the_identity(made, tmp_path,
     assert main(["label", "--from-dataset", str(tmp_path / "nothing"), "--out",
                  str(tmp_path / "x")]) == 2
     assert "no dataset manifest here" in capsys.readouterr().err
+
+
+def test_another_recording_into_finished_labels_is_refused(recording, labelled, tmp_path,
+                                                           capsys):
+    # issue 32: labelling a different recording into a finished directory kept the old shards,
+    # rewrote labels.source and reported success
+    other = _copy(recording, tmp_path / "fixed")
+    joints = np.load(other / "ep000" / "joints.npy")
+    np.save(other / "ep000" / "joints.npy", joints + np.float32(0.002))  # a fixed episode
+    before = {p.name: p.read_bytes() for p in labelled.glob("*.npz")}
+    manifest = load_manifest(labelled)
+    assert main(["label", str(other), "--out", str(labelled), "--no-progress"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "holds the labels of another recording" in err and "\n" not in err
+    assert {p.name: p.read_bytes() for p in labelled.glob("*.npz")} == before
+    assert load_manifest(labelled) == manifest  # not even labels.source was rewritten
+    # the same files elsewhere are the same recording: resumed, nothing redone
+    moved = _copy(recording, tmp_path / "moved")
+    assert main(["label", str(moved), "--out", str(labelled), "--no-progress"]) == 0
+    assert {p.name: p.read_bytes() for p in labelled.glob("*.npz")} == before
+    assert load_manifest(labelled)["labels"]["source_sha256"] == manifest["labels"][
+        "source_sha256"]
+
+
+def test_a_recordings_labels_carry_no_contact_truth(labelled, capsys):
+    # issue 32: contact_true repeated the perceived label, so it agreed with itself
+    m = load_manifest(labelled)
+    assert m["contact_truth"] == TRUTH_ABSENT and m["labels"]["kind"] == "recording"
+    assert m["train_counts"]["contact_agreement"] is None
+    rec = DiskDataset(labelled, Config.load(labelled / "config.json"), "train").read(0)
+    assert (rec["contact_true"] == CONTACT_UNKNOWN).all()
+    assert set(np.unique(rec["contact"]).tolist()) <= {0, 1}
+    assert contact_agreement(rec["contact"], rec["contact_true"]) is None
+    assert rec["ft"].shape == (1, 5, 6)
+    # the camera is in the manifest, in the recording's format
+    assert m["camera"]["width"] == 64 and len(m["camera"]["rot"]) == 3
+
+
+def test_a_simulated_dataset_round_trips_through_a_recording(made, tmp_path, capsys):
+    # issue 32: a simulated dataset written as a recording (public function), labelled, gives
+    # the analytic masks back
+    src = tmp_path / "sim"
+    generate_dataset(made.config, src, progress=False, make_record=lambda k, c, n: _record(made))
+    m = load_manifest(src)
+    assert m["contact_truth"] == TRUTH_SIMULATOR and m["camera"]["width"] == 64
+    rec_dir = dataset_to_recording(src, tmp_path / "rec")
+    rec = open_recording(rec_dir)
+    assert rec.episodes == ("ep000",) and rec.camera.width == 64
+    out = tmp_path / "labelled"
+    assert main(["label", str(rec_dir), "--out", str(out), "--no-progress"]) == 0
+    assert "contact label = geometric contact: n/a" in capsys.readouterr().out
+    got = DiskDataset(out, Config.load(out / "config.json"), "train").read(0)
+    truth = np.asarray(made.frames.mask_e)
+    mine = got["mask_e"][0].astype(bool)
+    assert (mine & truth).sum() / (mine | truth).sum() >= 0.97
+    # the F/T readings the shards carry give the contact label without a simulator: the made
+    # trajectory is free motion, so a wrong frame or sign (|F| ~ 2 m g ~ 1 N) would flag it
+    np.testing.assert_array_equal(got["ft"][0], _record(made)["ft"][0].astype(np.float32))
+    assert not got["contact"].any()
+
+
+def test_pusher_joints_put_the_pusher_where_mujoco_does(made):
+    import mujoco
+
+    from contactjax.perception.manipulator import joint_addresses, pusher_joints
+
+    m = made.scene.model
+    d = mujoco.MjData(m)
+    adr, _ = joint_addresses(made.scene)
+    pos, yaw, finger = np.array([0.05, -0.03, 0.12]), 0.4, 0.3
+    d.qpos[adr] = np.asarray(pusher_joints(pos, yaw, finger))
+    mujoco.mj_forward(m, d)
+    pusher = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, "pusher")
+    np.testing.assert_allclose(d.xpos[pusher], pos, atol=1e-9)
+    # the finger's tip swings towards the pusher's -x for a positive angle
+    tip = d.site_xpos[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, "tip")]
+    x_axis = d.xmat[pusher].reshape(3, 3)[:, 0]
+    assert np.dot(tip - d.xpos[made.scene.finger_body], x_axis) < 0
+    assert np.asarray(pusher_joints(np.array([0.0, 0.0, 0.17]), 0.0, 0.0)) == pytest.approx(0.0)
