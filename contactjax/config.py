@@ -1012,7 +1012,8 @@ class DepthNoiseConfig:
       std lateral_native_px * fy / native_fy_px pixels of this image (a sensor with focal length
       native_fy_px jitters edges by lateral_native_px of its own pixels; Nguyen et al.: ~0.8).
     dropout: each pixel is lost with probability `dropout`, an edge pixel with `edge_dropout`;
-      `n_holes` discs of radius hole_radius_px per frame are lost too.
+      `n_holes` discs of radius hole_radius_px per frame are lost too; hole_radius_px is in
+      pixels of an image ref_height_px high and follows the image size (H / ref_height_px).
     quantisation: disparity steps of a structured-light sensor, a depth step of
       disparity_step_per_m * z^2 metres (Khoshelham & Elberink 2012: 1/8 px of disparity at
       b f = 0.075 m * 585 px gives 0.00285), then uniform steps of quant_step_m (a uint16 depth
@@ -1032,6 +1033,7 @@ class DepthNoiseConfig:
     hole_radius_px: float = 1.0
     disparity_step_per_m: float = 0.0
     quant_step_m: float = 0.0
+    ref_height_px: int = 64
 
     def __post_init__(self):
         o = "DepthNoiseConfig"
@@ -1049,6 +1051,7 @@ class DepthNoiseConfig:
         _check_range(o, "hole_radius_px", self.hole_radius_px, 0.0, 1e3)
         _check_range(o, "disparity_step_per_m", self.disparity_step_per_m, 0.0, 1.0)
         _check_range(o, "quant_step_m", self.quant_step_m, 0.0, 1.0)
+        _check_int(o, "ref_height_px", self.ref_height_px, 1, 1 << 16)
 
 
 @dataclass(frozen=True)
@@ -1068,6 +1071,11 @@ class PerceptionConfig:
       point_weight adds that fraction of the point-to-point cost to point-to-plane (it keeps
       directions that no visible plane constrains determined).
     Pre-scan: prescan_frames noisy frames of the empty workspace, per-pixel median.
+    Pixels: window_px and min_cluster_px are given for an image ref_height_px high (the
+      defaults were chosen at 64x64) and follow the image size: `at_height(H)` gives window_px
+      * H / ref_height_px and min_cluster_px * (H / ref_height_px)^2 (a length and an area),
+      rounded, as the labeller uses them. At 32x32 the unscaled 4-pixel minimum dropped the
+      small fragments that a box's faces split into, ~3 of its ~24 pixels (issue 32).
     chunk: frames (and frame pairs) labelled per vectorized step (bounds memory).
     Contact (recordings): |F_c| > contact_threshold_n, the finger's acceleration from its
       dynamics model without contact ("model") or from frame-rate finite differences ("fd");
@@ -1094,6 +1102,19 @@ class PerceptionConfig:
     chunk: int = 1024
     contact_accel: str = "model"
     contact_threshold_n: float = 0.1
+    ref_height_px: int = 64
+
+    def at_height(self, height_px: int) -> PerceptionConfig:
+        """These settings for images `height_px` high: the pixel parameters scaled (a window's
+        half-width as a length, a cluster's size as an area), rounded half up, the cluster
+        size at least 1; ref_height_px becomes height_px."""
+        if not isinstance(height_px, int) or isinstance(height_px, bool) or height_px < 1:
+            raise ValueError(f"height_px={height_px!r} is invalid; expected an integer >= 1")
+        s = height_px / self.ref_height_px
+        return dataclasses.replace(
+            self, window_px=min(8, math.floor(self.window_px * s + 0.5)),
+            min_cluster_px=max(1, math.floor(self.min_cluster_px * s * s + 0.5)),
+            ref_height_px=height_px)
 
     def __post_init__(self):
         o = "PerceptionConfig"
@@ -1119,6 +1140,7 @@ class PerceptionConfig:
         _check_choice(o, "contact_accel", self.contact_accel, set(CONTACT_ACCELERATIONS))
         _check_range(o, "contact_threshold_n", self.contact_threshold_n, 0.0, 100.0,
                      lo_open=True)
+        _check_int(o, "ref_height_px", self.ref_height_px, 1, 1 << 16)
 
 
 def depth_noise_preset(name: str) -> DepthNoiseConfig:

@@ -13,7 +13,8 @@ Applied in this order to a clean z-depth image (0 = no return), with DepthNoiseC
    resolution of Kinect depth data", Sensors 2012), then to quant_step_m (a uint16 depth map in
    millimetres).
 4. Dropout and holes: each pixel is lost with probability `dropout`, an edge pixel with
-   `edge_dropout`, and `n_holes` discs of radius hole_radius_px at uniform positions are lost.
+   `edge_dropout`, and `n_holes` discs of radius hole_radius_px * H / ref_height_px pixels (the
+   radius follows the image size) at uniform positions are lost.
 Everything is elementwise or a fixed-size gather, so it is jit/vmap-able with static shapes.
 """
 
@@ -69,11 +70,12 @@ def _holes(key: PRNGKey, cfg: DepthNoiseConfig, shape: tuple[int, int]) -> Array
     h, w = shape
     if cfg.n_holes == 0:
         return jnp.zeros(shape, bool)
+    radius = cfg.hole_radius_px * h / cfg.ref_height_px  # follows the image size
     centres = jax.random.uniform(key, (cfg.n_holes, 2)) * jnp.array([h, w], jnp.float32)
     ii = jnp.arange(h, dtype=jnp.float32)[:, None] + 0.5
     jj = jnp.arange(w, dtype=jnp.float32)[None, :] + 0.5
     d2 = (ii[None] - centres[:, 0, None, None]) ** 2 + (jj[None] - centres[:, 1, None, None]) ** 2
-    return jnp.any(d2 <= cfg.hole_radius_px ** 2, axis=0)
+    return jnp.any(d2 <= radius ** 2, axis=0)
 
 
 def add_depth_noise(key: PRNGKey, cfg: DepthNoiseConfig, depth_m: Array, fy: Array) -> Array:

@@ -196,7 +196,8 @@ def label_trajectories(lab: Labeler, depth_m: Array, joint_qpos: Array, joint_qv
 
 def make_labeler(rig: ManipulatorRig, prescan: Prescan, cfg: PerceptionConfig,
                  frame_dt: float) -> Labeler:
-    """A `Labeler` (checks the pre-scan against the rig's camera).
+    """A `Labeler` (checks the pre-scan against the rig's camera). Its settings are `cfg` at
+    the camera's image height (`PerceptionConfig.at_height`: pixel parameters scaled).
 
     Raises:
       TypeError: cfg is not a PerceptionConfig. ValueError: a bad pre-scan shape or frame_dt.
@@ -206,7 +207,8 @@ def make_labeler(rig: ManipulatorRig, prescan: Prescan, cfg: PerceptionConfig,
     check_depth("prescan.depth_m", prescan.depth_m, rig.rscene.camera, lead=0)
     if not (isinstance(frame_dt, int | float) and frame_dt > 0):
         raise ValueError(f"frame_dt={frame_dt!r} is invalid; expected seconds > 0")
-    return Labeler(rig=rig, prescan=prescan, cfg=cfg, frame_dt=float(frame_dt))
+    return Labeler(rig=rig, prescan=prescan, cfg=cfg.at_height(rig.rscene.camera.height),
+                   frame_dt=float(frame_dt))
 
 
 __all__ = ["Labeler", "PerceptionLabels", "label_trajectories", "make_labeler"]

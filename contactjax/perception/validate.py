@@ -22,8 +22,14 @@ returns the metrics of `compare`:
   exact poses, on the analytic mask and clean depth: the part of the flow error that comes
   from finite differences at the frame rate, not from perception.
 
+`compare_datasets(src, relabelled)` measures a dataset relabelled by `contactjax label
+--from-dataset` against its source's analytic masks (the same pooled and per-frame IoU, the
+pixels missed per visible frame, and the frames whose perceived mask is empty while the object
+is visible).
+
     python -m contactjax.perception.validate [--size small|full] [--noise none,kinect]
-                                             [--out FILE.json]
+                                             [--res 32,64] [--out FILE.json]
+    python -m contactjax.perception.validate --datasets SRC RELABELLED [--out FILE.json]
 """
 
 from __future__ import annotations
@@ -47,8 +53,10 @@ from contactjax.config import (
     PerceptionConfig,
     RenderConfig,
     depth_noise_preset,
+    from_dict,
     perception_preset,
 )
+from contactjax.data import shards as sh
 from contactjax.perception import icp as icp_mod
 from contactjax.perception.contact import contact_from_ft, fd_acceleration, free_acceleration
 from contactjax.perception.flow import Motion, apply, identity_motion, object_flow
@@ -260,19 +268,63 @@ def _fd_truth_epe(cam, frames, truth, ok, dt: float) -> float:
     return float(err[m].mean()) if m.any() else float("nan")
 
 
-def validation_config(size: str) -> Config:
-    """The validation's Config: default sim, 64x64 frames, SIZES[size] trajectories."""
+def validation_config(size: str, resolution: int = 64) -> Config:
+    """The validation's Config: default sim, resolution x resolution frames, SIZES[size]
+    trajectories."""
     sz = SIZES[size]
-    return Config(render=RenderConfig(width=64, height=64, chunk=1024),
+    return Config(render=RenderConfig(width=resolution, height=resolution, chunk=1024),
                   data=DataConfig(n_traj=sz["n_traj"], n_frames=sz["n_frames"]))
 
 
+def compare_datasets(src_dir: str | Path, relabelled_dir: str | Path) -> dict[str, Any]:
+    """The object masks of a relabelled dataset against its source's analytic ones.
+
+    Args:
+      src_dir: a dataset of `contactjax generate`; relabelled_dir: `contactjax label
+        --from-dataset src_dir` of it.
+
+    Returns:
+      {"mask_iou": {"pooled", "frame_mean"}, "frames", "visible_frames", "object_px_mean"
+      (analytic pixels per visible frame), "missed_px_per_visible_frame",
+      "extra_px_per_visible_frame", "empty_where_visible"} over the trajectories the simulator
+      did not flag, both splits.
+
+    Raises:
+      FileNotFoundError / ManifestMismatchError / CorruptShardError: as the dataset reader.
+    """
+    src = sh.load_manifest(Path(src_dir))
+    if src is None:
+        raise FileNotFoundError(f"{Path(src_dir) / sh.MANIFEST}: no dataset manifest here")
+    config = from_dict(Config, src["config"])
+    truth, mine = [], []
+    for split in sh.SPLITS:
+        if src["splits"][split]["n_traj"] == 0:
+            continue
+        for (_, a), (_, b) in zip(sh.open_dataset(src_dir, config, split).records(),
+                                  sh.open_dataset(relabelled_dir, config, split).records(),
+                                  strict=True):
+            ok = a["status"] == 0
+            truth.append(a["mask_e"][ok].astype(bool))
+            mine.append(b["mask_e"][ok].astype(bool))
+    t, m = np.concatenate(truth), np.concatenate(mine)
+    t, m = t.reshape(-1, *t.shape[2:]), m.reshape(-1, *m.shape[2:])
+    vis = t.any(axis=(-2, -1))
+    n_vis = max(int(vis.sum()), 1)
+    return {"mask_iou": _iou(m, t), "frames": int(t.shape[0]), "visible_frames": int(vis.sum()),
+            "object_px_mean": float(t.sum(axis=(-2, -1))[vis].mean()) if vis.any() else 0.0,
+            "missed_px_per_visible_frame": float((t & ~m).sum() / n_vis),
+            "extra_px_per_visible_frame": float((m & ~t).sum() / n_vis),
+            "empty_where_visible": int((vis & ~m.any(axis=(-2, -1))).sum())}
+
+
 def goal_rows(results: dict[str, dict[str, Any]]) -> list[dict[str, Any]]:
-    """One row per noise setting: the measured values next to the issue's goals."""
+    """One row per noise setting (keys "none", "kinect", or "none@32" at another image size):
+    the measured values next to the issue's goals."""
     rows = []
-    for noise, r in results.items():
+    for name, r in results.items():
+        noise, _, res = name.partition("@")
         g = GOALS.get(noise, {})
-        row = {"noise": noise, "mask_iou": r["mask_iou"]["pooled"],
+        row = {"noise": noise, "res": res or "64", "mask_iou": r["mask_iou"]["pooled"],
                "mask_iou_frame": r["mask_iou"]["frame_mean"],
                "manip_iou": r["manip_iou"]["pooled"], "flow_epe_px": r["flow_epe_px"],
                "epe_common_px": r["flow_epe_common_px"], "pose_mm": r["pose_mm"]["mean"],
@@ -305,23 +357,39 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--size", choices=sorted(SIZES), default="small")
     p.add_argument("--noise", default="none,kinect",
                    help="comma-separated noise presets (none, kinect)")
+    p.add_argument("--res", default="64",
+                   help="comma-separated image sizes (square), e.g. 32,64 (default 64)")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--datasets", nargs=2, type=Path, default=None, metavar=("SRC", "RELABELLED"),
+                   help="instead: compare a dataset relabelled by `contactjax label "
+                        "--from-dataset SRC` with SRC's analytic masks")
     p.add_argument("--out", type=Path, default=None, help="write the JSON here")
     args = p.parse_args(argv)
-    config = validation_config(args.size)
-    results = {}
-    for name in [s.strip() for s in args.noise.split(",") if s.strip()]:
+    if args.datasets is not None:
+        out: dict[str, Any] = {"source": str(args.datasets[0]),
+                               "relabelled": str(args.datasets[1]),
+                               **compare_datasets(*args.datasets)}
+        print(json.dumps(out, indent=2))
+    else:
         try:
-            noise, pcfg = depth_noise_preset(name), perception_preset(name)
+            sizes = [int(r) for r in args.res.split(",") if r.strip()]
+            settings = [(name, depth_noise_preset(name), perception_preset(name))
+                        for name in [s.strip() for s in args.noise.split(",") if s.strip()]]
         except ValueError as e:
             print(f"validate: error: {e}", file=sys.stderr)
             return 2
-        results[name] = validate(config, pcfg, noise, config.data.n_traj, args.seed)
-    print(_table(goal_rows(results)))
+        results = {}
+        for res in sizes:
+            config = validation_config(args.size, res)
+            for name, noise, pcfg in settings:
+                key = name if res == 64 else f"{name}@{res}"
+                results[key] = validate(config, pcfg, noise, config.data.n_traj, args.seed)
+        print(_table(goal_rows(results)))
+        out = {"size": args.size, "seed": args.seed, "resolutions": sizes, "goals": GOALS,
+               "results": results}
     if args.out is not None:
         args.out.parent.mkdir(parents=True, exist_ok=True)
-        args.out.write_text(json.dumps({"size": args.size, "goals": GOALS, "results": results},
-                                       indent=2))
+        args.out.write_text(json.dumps(out, indent=2))
     return 0
 
 

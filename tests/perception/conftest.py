@@ -54,7 +54,18 @@ def _quat_z(a):
 
 @pytest.fixture(scope="session")
 def made() -> Made:
-    config = Config(render=RenderConfig(width=64, height=64, chunk=64),
+    return make_trajectory(64)
+
+
+@pytest.fixture(scope="session")
+def made32() -> Made:
+    """The same trajectory seen at 32x32 (the quick preset's image size)."""
+    return make_trajectory(32)
+
+
+def make_trajectory(size: int) -> Made:
+    """The hand-made trajectory, rendered at size x size."""
+    config = Config(render=RenderConfig(width=size, height=size, chunk=64),
                     data=DataConfig(n_traj=1, eval_traj=1, n_frames=T, H=2, shard_traj=1,
                                     batch_size=1))
     scene = build_scene(config.sim)

@@ -118,6 +118,35 @@ def test_pipeline_reproduces_the_analytic_labels_of_a_known_motion(made, labels)
     assert np.asarray(pl.flow_ok).all() and np.asarray(pl.visible).all()
 
 
+def test_labels_at_32x32_keep_the_objects_pixels(made32):
+    # issue 32: at 32x32 the cluster minimum of 4 pixels (chosen at 64x64) dropped the small
+    # fragments a box's faces split into, ~3 of its ~24 pixels per frame. Pixel parameters now
+    # follow the image size: a window as a length, a cluster size as an area.
+    rig = make_rig(made32.scene, made32.rscene)
+    prescan = prescan_from_depths(rig.rscene.camera, render_prescan_depth(
+        made32.rscene, made32.scene.model)[None])
+    lab = make_labeler(rig, prescan, PerceptionConfig(), DT)
+    assert (lab.cfg.window_px, lab.cfg.min_cluster_px, lab.cfg.ref_height_px) == (1, 1, 32)
+    pl = label_trajectories(lab, made32.frames.depth_m[None], made32.joints[None],
+                            made32.joint_vel[None])
+    me_t, me_p = np.asarray(made32.frames.mask_e), np.asarray(pl.mask_e[0])
+    assert me_t.sum(axis=(1, 2)).min() > 15
+    assert (me_t & me_p).sum() / (me_t | me_p).sum() >= 0.96
+    assert (me_t & ~me_p).sum() / len(me_t) <= 1.0  # pixels missed per frame
+    assert np.asarray(pl.visible).all()
+
+
+def test_pixel_parameters_follow_the_image_height():
+    cfg = PerceptionConfig(window_px=1, min_cluster_px=4)
+    assert (cfg.at_height(64).window_px, cfg.at_height(64).min_cluster_px) == (1, 4)
+    assert (cfg.at_height(32).window_px, cfg.at_height(32).min_cluster_px) == (1, 1)
+    assert (cfg.at_height(128).window_px, cfg.at_height(128).min_cluster_px) == (2, 16)
+    assert (cfg.at_height(16).window_px, cfg.at_height(16).min_cluster_px) == (0, 1)
+    assert cfg.at_height(64) == cfg  # at its own height nothing changes
+    with pytest.raises(ValueError, match="height_px=0 is invalid"):
+        cfg.at_height(0)
+
+
 def test_label_trajectories_checks_shapes(made, labels):
     lab, _ = labels
     with pytest.raises(ValueError, match=r"depth_m: expected shape \[N, N, 64, 64\]"):
