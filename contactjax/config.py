@@ -1070,6 +1070,12 @@ class PerceptionConfig:
       (more object pixels than max_points are subsampled evenly).
       point_weight adds that fraction of the point-to-point cost to point-to-plane (it keeps
       directions that no visible plane constrains determined).
+    Normals (pointcloud.grid_normals): a pixel's normal is the mean of its grid quadrants',
+      kept where at least normal_min_quadrants of them have both neighbours on the surface and
+      every two agree within normal_agree_deg. A single quadrant (the default) can give a
+      pixel at a box's corner a normal that mixes two faces; two quadrants within 10 deg give
+      exact normals on noise-free depth, but the defaults gave the better flow labels over the
+      validation set, with Kinect-like noise too (benchmarks/RESULTS.md).
     Pre-scan: prescan_frames noisy frames of the empty workspace, per-pixel median.
     Pixels: window_px and min_cluster_px are given for an image ref_height_px high (the
       defaults were chosen at 64x64) and follow the image size: `at_height(H)` gives window_px
@@ -1098,6 +1104,8 @@ class PerceptionConfig:
     max_dist_m: float = 0.02
     min_points: int = 6
     point_weight: float = 0.05
+    normal_agree_deg: float = 20.0
+    normal_min_quadrants: int = 1
     prescan_frames: int = 16
     chunk: int = 1024
     contact_accel: str = "model"
@@ -1135,6 +1143,8 @@ class PerceptionConfig:
         _check_range(o, "max_dist_m", self.max_dist_m, 0.0, 10.0, lo_open=True)
         _check_int(o, "min_points", self.min_points, 3, 1 << 20)
         _check_range(o, "point_weight", self.point_weight, 0.0, 1e3)
+        _check_range(o, "normal_agree_deg", self.normal_agree_deg, 0.0, 90.0, lo_open=True)
+        _check_int(o, "normal_min_quadrants", self.normal_min_quadrants, 1, 4)
         _check_int(o, "prescan_frames", self.prescan_frames, 1, 4096)
         _check_int(o, "chunk", self.chunk, 1, 1 << 24)
         _check_choice(o, "contact_accel", self.contact_accel, set(CONTACT_ACCELERATIONS))
@@ -1144,7 +1154,14 @@ class PerceptionConfig:
 
 
 def depth_noise_preset(name: str) -> DepthNoiseConfig:
-    """'none' (the default: off) or 'kinect' (a Kinect v1-like sensor, see DepthNoiseConfig)."""
+    """'none' (the default: off) or 'kinect' (a Kinect v1-like sensor, see DepthNoiseConfig).
+
+    Where the kinect numbers come from: the axial and lateral noise from Nguyen et al. 2012's
+    measurements and the disparity step from Khoshelham & Elberink 2012 (sources); the
+    dropout (0.5% of pixels, 10% at depth edges) and the one hole of radius 1 px (at 64 rows)
+    per frame are assumptions, neither from a source nor measured on a sensor
+    (tests/perception/test_perception_geometry.py checks that they are applied as stated).
+    """
     if name == "none":
         return DepthNoiseConfig()
     if name == "kinect":

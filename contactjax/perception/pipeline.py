@@ -105,7 +105,8 @@ def _frame(lab: Labeler, depth: Array, qpos: Array, qvel: Array) -> _Frame:
     cfg = lab.cfg
     kin = forward_kinematics(lab.rig, qpos, qvel)
     mv = manipulator_view(lab.rig, kin, depth, cfg.manip_tol_m)
-    cloud = make_cloud(lab.camera, depth, cfg.continuity_m)
+    cloud = make_cloud(lab.camera, depth, cfg.continuity_m, cfg.normal_agree_deg,
+                       cfg.normal_min_quadrants)
     seg = segment_object(cloud, depth, lab.prescan, mv.points, mv.drawn, cfg)
     ps = icp_mod.select_points(seg.mask_e, cloud, cfg.max_points)
     return _Frame(mask_m=mv.mask_m, flow_m=mv.flow_m_px_per_s * lab.frame_dt, mask_e=seg.mask_e,

@@ -110,7 +110,8 @@ def _unit(v: Array) -> tuple[Array, Array]:
 
 
 def grid_normals(cam: Camera, points: Array, valid: Array, continuity_m: float,
-                 max_angle_deg: float = MAX_NORMAL_ANGLE_DEG) -> tuple[Array, Array]:
+                 max_angle_deg: float = MAX_NORMAL_ANGLE_DEG, min_quadrants: int = 1
+                 ) -> tuple[Array, Array]:
     """Normals of a projective cloud from its grid neighbours (one frame).
 
     Args:
@@ -118,6 +119,8 @@ def grid_normals(cam: Camera, points: Array, valid: Array, continuity_m: float,
       points: [H, W, 3] world points; valid: [H, W] bool.
       continuity_m: neighbours whose points are farther apart than this are not on one surface.
       max_angle_deg: two quadrant normals further apart than this give no normal.
+      min_quadrants: a normal needs this many quadrants with both neighbours on the surface
+        (a single one cannot show a crease: at a box's corner it mixes the faces).
 
     Returns:
       normals: [H, W, 3] unit normals facing the camera (0 where not ok); ok: [H, W] bool.
@@ -148,17 +151,19 @@ def grid_normals(cam: Camera, points: Array, valid: Array, continuity_m: float,
         for b in range(a + 1, 4):
             (ua, oka), (ub, okb) = units[a], units[b]
             agree = agree & (~(oka & okb) | (jnp.sum(ua * ub, axis=-1) > cos_max))
-    ok = ok_n & agree & (sum(ok.astype(jnp.int32) for _, ok in units) >= 1)
+    ok = ok_n & agree & (sum(ok.astype(jnp.int32) for _, ok in units) >= max(min_quadrants, 1))
     n = mean
     to_cam = cam.position - points
     n = jnp.where(jnp.sum(n * to_cam, axis=-1, keepdims=True) < 0, -n, n)
     return jnp.where(ok[..., None], n, 0.0), ok
 
 
-def make_cloud(cam: Camera, depth_m: Array, continuity_m: float) -> Cloud:
-    """The `Cloud` of one depth image [H, W] (jit/vmap-able; vmap it over frames)."""
+def make_cloud(cam: Camera, depth_m: Array, continuity_m: float,
+               max_angle_deg: float = MAX_NORMAL_ANGLE_DEG, min_quadrants: int = 1) -> Cloud:
+    """The `Cloud` of one depth image [H, W] (jit/vmap-able; vmap it over frames); normals as
+    `grid_normals`."""
     pts, valid = depth_to_points(cam, depth_m)
-    n, ok = grid_normals(cam, pts, valid, continuity_m)
+    n, ok = grid_normals(cam, pts, valid, continuity_m, max_angle_deg, min_quadrants)
     return Cloud(points=pts, valid=valid, normals=n, normal_ok=ok)
 
 

@@ -1,10 +1,13 @@
 """A hand-made 5-frame trajectory of the pusher scene (C MuJoCo poses, analytic render), so the
 perception tests need no MJX simulation: the box translates and spins at constant rates, the
-pusher moves beside it."""
+pusher moves beside it. The box starts at a yaw of 0.1 rad, where the camera sees its top and
+two of its sides (at 0.3 rad one side is nearly edge-on and no plane fixes the slide along
+it: benchmarks/RESULTS.md, "Perception labels")."""
 
 from __future__ import annotations
 
 import dataclasses
+import os
 
 import jax.numpy as jnp
 import mujoco
@@ -63,7 +66,7 @@ def made32() -> Made:
     return make_trajectory(32)
 
 
-def make_trajectory(size: int) -> Made:
+def make_trajectory(size: int, yaw0: float = 0.1) -> Made:
     """The hand-made trajectory, rendered at size x size."""
     config = Config(render=RenderConfig(width=size, height=size, chunk=64),
                     data=DataConfig(n_traj=1, eval_traj=1, n_frames=T, H=2, shard_traj=1,
@@ -82,7 +85,7 @@ def make_trajectory(size: int) -> Made:
         d.qpos[:] = m.qpos0
         d.qvel[:] = 0.0
         d.qpos[a:a + 3] = np.array([0.02, 0.01, 0.04]) + V_OBJ * DT * t
-        d.qpos[a + 3:a + 7] = _quat_z(0.3 + W_OBJ * DT * t)
+        d.qpos[a + 3:a + 7] = _quat_z(yaw0 + W_OBJ * DT * t)
         d.qvel[da:da + 3] = V_OBJ
         d.qvel[da + 5] = W_OBJ
         d.qpos[jadr] = np.array([-0.16, 0.1, 0.0, 0.5, 0.2]) + j_vel * DT * t
@@ -98,7 +101,22 @@ def make_trajectory(size: int) -> Made:
     qpos, qvel = np.array(qpos), np.array(qvel)
     b = int(scene.object_bodies[0])
     xpos = np.asarray(st.xpos)[:, b]
-    xquat = np.array([_quat_z(0.3 + W_OBJ * DT * t) for t in range(T)])
+    xquat = np.array([_quat_z(yaw0 + W_OBJ * DT * t) for t in range(T)])
     return Made(config=config, scene=scene, rscene=rscene, frames=frames, qpos=qpos, qvel=qvel,
                 joints=qpos[:, jadr].astype(np.float32), joint_vel=qvel[:, jdof].astype(np.float32),
                 obj_xpos=xpos, obj_xquat=xquat, force=np.array(force))
+
+
+@pytest.fixture(scope="session")
+def open3d():
+    """The open3d module (ICP's reference); skips the test without it or, with
+    CONTACTJAX_REQUIRE_OPEN3D=1 as in CI, fails it."""
+    try:
+        import open3d as o3d
+    except (ImportError, OSError) as e:  # OSError: a missing system library (libusb)
+        msg = (f"open3d is not importable ({e}): pip install open3d-cpu, and apt-get install "
+               f"libusb-1.0-0")
+        if os.environ.get("CONTACTJAX_REQUIRE_OPEN3D") == "1":
+            pytest.fail(msg)
+        pytest.skip(msg)
+    return o3d

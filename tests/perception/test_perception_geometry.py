@@ -67,6 +67,24 @@ def test_grid_normals_drop_a_crease():
     assert not ok[5:15, 11:13].any() and ok[5:15, 3:9].all()
 
 
+def test_grid_normals_need_two_quadrants_to_see_a_crease():
+    # issue 32: a pixel whose only usable quadrant spans the crease (its up and left
+    # neighbours have no return) got a normal mixing both planes, accepted for lack of a
+    # second quadrant to disagree with
+    depth = _plane_depth(CAM, np.array([0.0, 0.0, 1.0]), 0.0)
+    jj = np.arange(24)[None, :].repeat(20, 0)
+    depth = depth - 0.002 * np.abs(jj - 11.5)  # a shallow roof: its planes 8 deg apart
+    depth[9, 11] = depth[10, 10] = 0.0
+    pts, valid = P.depth_to_points(CAM, jnp.asarray(depth, jnp.float32))
+    one_n, one = P.grid_normals(CAM, pts, valid, 0.2, 20.0, min_quadrants=1)
+    _, two = P.grid_normals(CAM, pts, valid, 0.2, 20.0, min_quadrants=2)
+    left = np.asarray(one_n)[10, 5]  # the left plane's normal, from a pixel inside it
+    assert bool(one[10, 11]) and np.degrees(np.arccos(np.clip(
+        np.dot(np.asarray(one_n)[10, 11], left), -1, 1))) > 2.0
+    assert not bool(two[10, 11])
+    assert np.asarray(two)[5:15, 3:9].all()  # inside a plane every quadrant agrees
+
+
 def test_prescan_median_ignores_missing_returns():
     rng = np.random.default_rng(1)
     d = rng.uniform(0.8, 1.2, (5, 20, 24)).astype(np.float32)
@@ -147,18 +165,92 @@ def test_segment_object_finds_a_box_on_the_table_and_not_the_manipulator():
     assert float(iou) == 1.0
 
 
-def test_depth_noise_is_keyed_off_by_default_and_matches_its_statistics():
+def test_depth_noise_is_keyed_and_off_by_default():
     depth = jnp.full((64, 64), 1.2, jnp.float32)
-    assert N.add_depth_noise(jax.random.key(0), DepthNoiseConfig(), depth, 50.0) is not None
     np.testing.assert_array_equal(np.asarray(N.add_depth_noise(
         jax.random.key(0), DepthNoiseConfig(), depth, 50.0)), np.asarray(depth))
     cfg = DepthNoiseConfig(enabled=True)
     a = N.noisy_depths(jax.random.key(1), cfg, jnp.broadcast_to(depth, (8, 64, 64)), 50.0)
     b = N.noisy_depths(jax.random.key(1), cfg, jnp.broadcast_to(depth, (8, 64, 64)), 50.0)
     np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
-    sigma = 0.0012 + 0.0019 * (1.2 - 0.4) ** 2  # Nguyen et al. 2012
-    assert np.std(np.asarray(a)) == pytest.approx(sigma, rel=0.03)
-    assert abs(np.mean(np.asarray(a)) - 1.2) < 3 * sigma / np.sqrt(a.size)
+    c = N.noisy_depths(jax.random.key(2), cfg, jnp.broadcast_to(depth, (8, 64, 64)), 50.0)
+    assert not np.array_equal(np.asarray(a), np.asarray(c))
+
+
+def _nguyen_axial_sigma_m(z_m):
+    """Nguyen, Izadi & Lovell 2012 (3DIMPVT), eq. for the Kinect's axial noise at 10-60 deg:
+    sigma_z(z) = 0.0012 + 0.0019 (z - 0.4)^2 metres, typed from the paper, not the config."""
+    return 0.0012 + 0.0019 * (np.asarray(z_m) - 0.4) ** 2
+
+
+@pytest.mark.parametrize("z", [0.6, 1.0, 1.8, 3.0])
+def test_kinect_axial_noise_follows_nguyen_et_al_over_depth(z):
+    # issue 32: only 1.2 m was checked, against the config's own constants. The kinect
+    # preset's axial model without its quantisation (a separate, second term) at 4 depths.
+    k = depth_noise_preset("kinect")
+    axial = DepthNoiseConfig(enabled=True, axial_a_m=k.axial_a_m, axial_b_per_m=k.axial_b_per_m,
+                             axial_z0_m=k.axial_z0_m, lateral_native_px=0.0)
+    depth = jnp.full((16, 64, 64), z, jnp.float32)
+    a = np.asarray(N.noisy_depths(jax.random.key(5), axial, depth, 50.0), np.float64)
+    sigma = _nguyen_axial_sigma_m(z)
+    # 65536 samples: the sample std is within 1.5% of sigma with ~99.99% probability
+    assert np.std(a) == pytest.approx(sigma, rel=0.015)
+    assert abs(np.mean(a) - z) < 4 * sigma / np.sqrt(a.size)
+
+
+def _rounded_normal_var(sigma):
+    """Variance of round(sigma * N(0, 1)) (the jitter's whole-pixel offsets), by summation."""
+    from scipy.stats import norm
+
+    k = np.arange(-60, 61)
+    p = norm.cdf((k + 0.5) / sigma) - norm.cdf((k - 0.5) / sigma)
+    return float(np.sum(p * k ** 2))
+
+
+@pytest.mark.parametrize("native_px, fy", [(0.8, 585.0), (0.8, 2 * 585.0), (3.0, 50.0)])
+def test_lateral_jitter_has_its_stated_sigma(native_px, fy):
+    # issue 32: the lateral sigma is lateral_native_px at the sensor's own focal length
+    # (Nguyen et al. 2012: ~0.8 of its pixels), scaled by fy / native_fy_px in this image. A
+    # ramp of 2 cm per column makes every pixel an edge and turns the column it took its
+    # depth from into a depth, so the offsets are read back exactly.
+    cfg = DepthNoiseConfig(enabled=True, axial_a_m=0.0, axial_b_per_m=0.0,
+                           lateral_native_px=native_px, native_fy_px=585.0)
+    w = 96
+    ramp = 1.0 + 0.02 * np.arange(w, dtype=np.float32)
+    depth = jnp.broadcast_to(jnp.asarray(ramp), (32, 64, w))
+    out = np.asarray(N.noisy_depths(jax.random.key(6), cfg, depth, fy), np.float64)
+    cols = np.rint((out - 1.0) / 0.02) - np.arange(w)
+    margin = 20  # offsets clipped at the border stay out of the sample
+    off = cols[..., margin:w - margin]
+    sigma = native_px * fy / 585.0
+    assert np.var(off) == pytest.approx(_rounded_normal_var(sigma), rel=0.05)
+
+
+def test_kinect_dropout_and_holes_are_applied_at_their_stated_values():
+    # The preset's dropout (0.5% of pixels, 10% at depth edges) and holes (one disc of radius
+    # 1 px at 64 rows per frame) are assumptions, not measured on a sensor and not from a
+    # source (config.depth_noise_preset says so); this checks they are what is applied.
+    k = depth_noise_preset("kinect")
+    only = dict(enabled=True, axial_a_m=0.0, axial_b_per_m=0.0, lateral_native_px=0.0)
+    flat = jnp.full((64, 64, 64), 1.0, jnp.float32)
+    lost = np.asarray(N.noisy_depths(jax.random.key(7), DepthNoiseConfig(
+        **only, dropout=k.dropout), flat, 50.0)) == 0
+    assert lost.mean() == pytest.approx(k.dropout, rel=0.1)
+    step = np.full((64, 64, 64), 1.0, np.float32)
+    step[..., 32:] = 0.9  # columns 31 and 32 are depth edges (and the image's border)
+    out = (np.asarray(N.noisy_depths(jax.random.key(8), DepthNoiseConfig(
+        **only, edge_dropout=k.edge_dropout), jnp.asarray(step), 50.0)) == 0)[:, 1:-1]
+    assert out[..., 31:33].mean() == pytest.approx(k.edge_dropout, rel=0.1)
+    assert not out[..., 1:31].any() and not out[..., 33:-1].any()
+    holes = np.asarray(N.noisy_depths(jax.random.key(9), DepthNoiseConfig(
+        **only, n_holes=k.n_holes, hole_radius_px=k.hole_radius_px), flat, 50.0)) == 0
+    # a disc of radius r at a uniform position covers pi r^2 pixel centres on average
+    assert holes.sum(axis=(1, 2)).mean() == pytest.approx(
+        k.n_holes * np.pi * k.hole_radius_px ** 2, rel=0.2)
+    # the radius follows the image size: at 32 rows a disc of the preset covers a quarter
+    small = np.asarray(N.noisy_depths(jax.random.key(9), DepthNoiseConfig(
+        **only, n_holes=k.n_holes, hole_radius_px=4.0), jnp.full((64, 32, 32), 1.0), 50.0)) == 0
+    assert small.sum(axis=(1, 2)).mean() == pytest.approx(np.pi * 2.0 ** 2, rel=0.2)
 
 
 def test_depth_noise_quantises_drops_and_punches_holes():

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -145,28 +147,8 @@ def test_select_points_keeps_n_evenly_spread_points():
     assert int(np.asarray(small.valid).sum()) == 100
 
 
-def _open3d():
-    try:
-        import open3d as o3d
-    except (ImportError, OSError) as e:  # OSError: a missing system library (libusb)
-        pytest.skip(f"open3d is not importable ({e}); pip install open3d-cpu")
-    return o3d
-
-
-@pytest.mark.parametrize("method", ["point_to_point", "point_to_plane"])
-def test_icp_agrees_with_open3d_on_resampled_surfaces(run_icp, method):
-    o3d = _open3d()
-    rng = np.random.default_rng(6)
-    # two independent samplings of one box surface: no exact correspondences exist
-    p_src, n_src = _box_surface(rng, 300)
-    p_tgt, n_tgt = _box_surface(rng, 300)
-    rot, trans = _motion(rng, 4.0, 0.006)
-    p_tgt, n_tgt = p_tgt @ rot.T + trans, n_tgt @ rot.T
-    max_dist = 0.02
-    cfg = PerceptionConfig(icp_method=method, max_iters=200, max_dist_m=max_dist,
-                           point_weight=0.0, tol_m=1e-9, tol_rad=1e-9)
-    res = run_icp(cfg, CAM, _pointset(p_src, n_src), _pointset(p_tgt, n_tgt), EMPTY,
-                  jnp.zeros((8, 8), bool), jnp.eye(3), jnp.zeros(3))
+def _o3d_icp(o3d, method, p_src, p_tgt, n_tgt, max_dist, init, criteria=None):
+    """Open3D's registration of the two point sets (its default criteria unless given)."""
     reg = o3d.pipelines.registration
     src, tgt = o3d.geometry.PointCloud(), o3d.geometry.PointCloud()
     src.points = o3d.utility.Vector3dVector(p_src)
@@ -174,14 +156,88 @@ def test_icp_agrees_with_open3d_on_resampled_surfaces(run_icp, method):
     tgt.normals = o3d.utility.Vector3dVector(n_tgt)
     est = (reg.TransformationEstimationPointToPoint() if method == "point_to_point"
            else reg.TransformationEstimationPointToPlane())
-    ref = reg.registration_icp(src, tgt, max_dist, np.eye(4), est,
-                               reg.ICPConvergenceCriteria(1e-12, 1e-12, 200)).transformation
-    ours = np.asarray(res.rot, np.float64)
-    angle = np.degrees(np.arccos(np.clip((np.trace(ours @ ref[:3, :3].T) - 1) / 2, -1, 1)))
-    assert angle < 0.05
+    args = () if criteria is None else (criteria,)
+    return reg.registration_icp(src, tgt, max_dist, init, est, *args)
+
+
+def _angle_deg(a, b):
+    return np.degrees(np.arccos(np.clip((np.trace(a @ b.T) - 1) / 2, -1, 1)))
+
+
+def _resampled(rng, angle_deg=4.0, shift_m=0.006):
+    """Two independent samplings of one box surface, the second moved: no exact pairs."""
+    p_src, n_src = _box_surface(rng, 300)
+    p_tgt, n_tgt = _box_surface(rng, 300)
+    rot, trans = _motion(rng, angle_deg, shift_m)
+    return p_src, n_src, p_tgt @ rot.T + trans, n_tgt @ rot.T, rot, trans
+
+
+@pytest.mark.parametrize("method", ["point_to_point", "point_to_plane"])
+def test_icp_agrees_with_open3d_on_resampled_surfaces(run_icp, open3d, method):
+    p_src, n_src, p_tgt, n_tgt, rot, trans = _resampled(np.random.default_rng(6))
+    max_dist = 0.02
+    cfg = PerceptionConfig(icp_method=method, max_iters=200, max_dist_m=max_dist,
+                           point_weight=0.0, tol_m=1e-9, tol_rad=1e-9)
+    res = run_icp(cfg, CAM, _pointset(p_src, n_src), _pointset(p_tgt, n_tgt), EMPTY,
+                  jnp.zeros((8, 8), bool), jnp.eye(3), jnp.zeros(3))
+    ref = _o3d_icp(open3d, method, p_src, p_tgt, n_tgt, max_dist, np.eye(4),
+                   open3d.pipelines.registration.ICPConvergenceCriteria(1e-12, 1e-12, 200)
+                   ).transformation
+    assert _angle_deg(np.asarray(res.rot, np.float64), ref[:3, :3]) < 0.05
     np.testing.assert_allclose(np.asarray(res.trans), ref[:3, 3], atol=2e-4)
     # both land near the true motion (sampling error of the surfaces)
     assert np.linalg.norm(np.asarray(res.trans) - trans) < 2e-3
+
+
+def test_icp_at_the_package_defaults_agrees_with_open3d_at_its_defaults(run_icp, open3d):
+    # issue 32: only point_weight=0, 200 iterations and tolerance 1e-9 were compared. Here
+    # both run their defaults on a frame-to-frame motion: ours point-to-plane, nearest pairs,
+    # 30 iterations, tolerance 1e-6, pairs within 2 cm, and 5% of the point-to-point cost
+    # (Open3D's point-to-plane has none); Open3D's convergence criteria.
+    p_src, n_src, p_tgt, n_tgt, rot, trans = _resampled(np.random.default_rng(16), 1.0, 0.002)
+    cfg = PerceptionConfig()
+    src, tgt = _pointset(p_src, n_src), _pointset(p_tgt, n_tgt)
+    res = run_icp(cfg, CAM, src, tgt, EMPTY, jnp.zeros((8, 8), bool), jnp.eye(3), jnp.zeros(3))
+    assert int(res.status) == I.STATUS_CONVERGED and int(res.iterations) < cfg.max_iters
+    ref = _o3d_icp(open3d, cfg.icp_method, p_src, p_tgt, n_tgt, cfg.max_dist_m, np.eye(4))
+    ours = np.asarray(res.rot, np.float64)
+    # the point term pulls towards the two samplings' points, by ~0.1 deg here
+    assert _angle_deg(ours, ref.transformation[:3, :3]) < 0.15
+    np.testing.assert_allclose(np.asarray(res.trans), ref.transformation[:3, 3], atol=5e-5)
+    assert _angle_deg(ours, rot) <= _angle_deg(ref.transformation[:3, :3], rot) + 0.1
+    # without it, the same defaults are Open3D's registration
+    plane = run_icp(dataclasses.replace(cfg, point_weight=0.0), CAM, src, tgt, EMPTY,
+                    jnp.zeros((8, 8), bool), jnp.eye(3), jnp.zeros(3))
+    assert _angle_deg(np.asarray(plane.rot, np.float64), ref.transformation[:3, :3]) < 0.02
+    np.testing.assert_allclose(np.asarray(plane.trans), ref.transformation[:3, 3], atol=1e-5)
+
+
+def test_icp_from_identity_fails_where_the_initial_guess_succeeds_as_open3ds(run_icp, open3d):
+    # a motion beyond max_dist_m: from the identity no pair is within reach, from the
+    # previous frame's motion (the pipeline's guess) the registration succeeds
+    rng = np.random.default_rng(26)
+    p_src, n_src, p_tgt, n_tgt, rot, trans = _resampled(rng, 3.0, 0.0)
+    shift = np.array([0.1, -0.03, 0.0])  # more than the box and max_dist_m
+    p_tgt, trans = p_tgt + shift, trans + shift
+    guess_rot, guess_trans = _motion(rng, 1.0, 0.0)[0] @ rot, trans + np.array([0.004, 0, 0])
+    cfg = PerceptionConfig()
+    src, tgt = _pointset(p_src, n_src), _pointset(p_tgt, n_tgt)
+    run = lambda r, t: run_icp(cfg, CAM, src, tgt, EMPTY, jnp.zeros((8, 8), bool),  # noqa: E731
+                               jnp.asarray(r, jnp.float32), jnp.asarray(t, jnp.float32))
+    cold = run(np.eye(3), np.zeros(3))
+    assert int(cold.status) == I.STATUS_TOO_FEW
+    init = np.eye(4)
+    ref_cold = _o3d_icp(open3d, "point_to_plane", p_src, p_tgt, n_tgt, cfg.max_dist_m, init)
+    assert ref_cold.fitness == 0.0  # Open3D finds no pair either
+    warm = run(guess_rot, guess_trans)
+    assert int(warm.status) == I.STATUS_CONVERGED
+    init[:3, :3], init[:3, 3] = guess_rot, guess_trans
+    ref = _o3d_icp(open3d, "point_to_plane", p_src, p_tgt, n_tgt, cfg.max_dist_m, init)
+    assert ref.fitness > 0.9
+    # as at the defaults above: within the point term's pull of Open3D's answer
+    assert _angle_deg(np.asarray(warm.rot, np.float64), ref.transformation[:3, :3]) < 0.15
+    np.testing.assert_allclose(np.asarray(warm.trans), ref.transformation[:3, 3], atol=1e-4)
+    assert np.linalg.norm(np.asarray(warm.trans) - trans) < 2e-3
 
 
 def test_projective_pairs_match_the_pixel_each_point_projects_to():

@@ -21,7 +21,7 @@ from contactjax.perception.manipulator import (
 from contactjax.perception.pipeline import label_trajectories, make_labeler
 from contactjax.perception.pointcloud import prescan_from_depths, render_prescan_depth
 from contactjax.perception.validate import true_motions
-from tests.perception.conftest import DT, V_OBJ, W_OBJ, T
+from tests.perception.conftest import DT, T
 
 
 @pytest.fixture(scope="module")
@@ -29,11 +29,22 @@ def rig(made):
     return make_rig(made.scene, made.rscene)
 
 
+# Point-to-plane alone, with normals from two or more quadrants that agree within 10 deg: the
+# settings under which frame-to-frame ICP resolves this slow motion. The defaults add 5% of the
+# point-to-point cost, which keeps directions that no visible plane holds from drifting on the
+# validation set but, between two samplings of one face, turns a 0.57 deg yaw into a ~0.8 deg
+# tilt (benchmarks/RESULTS.md, "Perception labels").
+ACCURATE = PerceptionConfig(point_weight=0.0, normal_min_quadrants=2, normal_agree_deg=10.0)
+
+
+def _prescan(made, rig):
+    return prescan_from_depths(rig.rscene.camera,
+                               render_prescan_depth(made.rscene, made.scene.model)[None])
+
+
 @pytest.fixture(scope="module")
 def labels(made, rig):
-    prescan = prescan_from_depths(rig.rscene.camera,
-                                  render_prescan_depth(made.rscene, made.scene.model)[None])
-    lab = make_labeler(rig, prescan, PerceptionConfig(), DT)
+    lab = make_labeler(rig, _prescan(made, rig), ACCURATE, DT)
     return lab, label_trajectories(lab, made.frames.depth_m[None], made.joints[None],
                                    made.joint_vel[None])
 
@@ -80,9 +91,13 @@ def test_manipulator_view_matches_the_analytic_mask_and_flow(made, rig):
     d = np.asarray(fr.depth_m[0]).copy()
     rows, cols = np.nonzero(np.asarray(fr.mask_m[0]))
     d[rows[0], cols[0]] -= 0.05
-    mv = manipulator_view(rig, kin if False else forward_kinematics(
-        rig, jnp.asarray(made.joints[0]), jnp.asarray(made.joint_vel[0])), jnp.asarray(d), 0.01)
+    kin = forward_kinematics(rig, jnp.asarray(made.joints[0]), jnp.asarray(made.joint_vel[0]))
+    mv = manipulator_view(rig, kin, jnp.asarray(d), 0.01)
     assert not bool(mv.mask_m[rows[0], cols[0]])
+
+
+def _rotation_deg(rot):
+    return np.degrees(np.arccos(np.clip((np.trace(rot, axis1=-2, axis2=-1) - 1) / 2, -1, 1)))
 
 
 def test_pipeline_reproduces_the_analytic_labels_of_a_known_motion(made, labels):
@@ -93,27 +108,29 @@ def test_pipeline_reproduces_the_analytic_labels_of_a_known_motion(made, labels)
     assert me_t.sum() > 5 * 40 and iou > 0.97
     mm_t, mm_p = np.asarray(fr.mask_m), np.asarray(pl.mask_m[0])
     assert (mm_t & mm_p).sum() / (mm_t | mm_p).sum() > 0.99
-    rot_t, trans_t = true_motions(made.obj_xpos[None], made.obj_xquat[None])
+    rot_t, _ = true_motions(made.obj_xpos[None], made.obj_xquat[None])
     assert (np.asarray(pl.icp_status) == I.STATUS_CONVERGED).all()
+    # issue 32: bounds of 1 mm and 1.5 deg against 1.7 mm and 0.57 deg of motion per frame
+    # passed an identity estimate. Each pair's error is now at most 10% of its true motion
+    # (the body origin's displacement, the rotation angle); the identity's is 100%.
     x = made.obj_xpos
-    moved = np.einsum("tij,tj->ti", np.asarray(pl.motion.rot[0]), x[:-1]) + np.asarray(
-        pl.motion.trans[0])
-    # slow motion (1.7 mm and 0.57 deg per frame, seen through ~11 mm pixels): the regime in
-    # which frame-to-frame ICP meets the issue's goals; faster turns lag (benchmarks/RESULTS.md)
-    err = np.linalg.norm(moved - x[1:], axis=-1)
-    assert err.max() < 1e-3
-    rel = np.asarray(pl.motion.rot[0]) @ np.swapaxes(rot_t[0], -1, -2)
-    ang = np.degrees(np.arccos(np.clip((np.trace(rel, axis1=-2, axis2=-1) - 1) / 2, -1, 1)))
-    # A known limitation, not a goal met: this slow yaw (0.57 deg per frame) is not resolved
-    # (the estimates carry a ~0.5 deg tilt about a horizontal axis and a yaw of -0.6..0.3 deg,
-    # from the point_weight share of point-to-point pairs; benchmarks/RESULTS.md). This bound
-    # catches gross failures only.
-    assert ang.max() < 1.5
-    # flow: the analytic motion field of the constant twist, per frame; central differences of
-    # a constant twist differ from it by O((w dt)^2)
-    epe = np.linalg.norm(np.asarray(pl.flow_e[0]) - np.asarray(fr.flow_e_px_per_s) * DT, axis=-1)
+    true_mm = 1e3 * np.linalg.norm(x[1:] - x[:-1], axis=-1)
+    true_deg = _rotation_deg(rot_t[0])
+    assert true_mm.min() > 1.5 and true_deg.min() > 0.5
+    moved = np.einsum("tij,tj->ti", np.asarray(pl.motion.rot[0], np.float64), x[:-1]) + \
+        np.asarray(pl.motion.trans[0], np.float64)
+    err_mm = 1e3 * np.linalg.norm(moved - x[1:], axis=-1)
+    err_deg = _rotation_deg(np.asarray(pl.motion.rot[0], np.float64)
+                            @ np.swapaxes(rot_t[0], -1, -2))
+    assert np.all(err_mm <= 0.1 * true_mm), err_mm / true_mm
+    assert np.all(err_deg <= 0.1 * true_deg), err_deg / true_deg
+    # flow: the analytic motion field of the constant twist, per frame, on the pixels of both
+    # masks; central differences of a constant twist differ from it by O((w dt)^2), so the
+    # error follows the motion's (at most 10% of the mean flow)
+    flow_t = np.asarray(fr.flow_e_px_per_s) * DT
+    epe = np.linalg.norm(np.asarray(pl.flow_e[0]) - flow_t, axis=-1)
     common = me_t & me_p
-    assert epe[common].mean() < 0.1
+    assert epe[common].mean() <= 0.1 * np.linalg.norm(flow_t, axis=-1)[common].mean()
     assert np.abs(np.asarray(pl.flow_e[0])[~me_p]).max() == 0
     assert np.asarray(pl.flow_ok).all() and np.asarray(pl.visible).all()
 
@@ -123,9 +140,7 @@ def test_labels_at_32x32_keep_the_objects_pixels(made32):
     # fragments a box's faces split into, ~3 of its ~24 pixels per frame. Pixel parameters now
     # follow the image size: a window as a length, a cluster size as an area.
     rig = make_rig(made32.scene, made32.rscene)
-    prescan = prescan_from_depths(rig.rscene.camera, render_prescan_depth(
-        made32.rscene, made32.scene.model)[None])
-    lab = make_labeler(rig, prescan, PerceptionConfig(), DT)
+    lab = make_labeler(rig, _prescan(made32, rig), PerceptionConfig(), DT)
     assert (lab.cfg.window_px, lab.cfg.min_cluster_px, lab.cfg.ref_height_px) == (1, 1, 32)
     pl = label_trajectories(lab, made32.frames.depth_m[None], made32.joints[None],
                             made32.joint_vel[None])
@@ -191,11 +206,6 @@ def test_free_motion_gives_zero_contact_force(made, rig):
                                   float(m.body_mass[made.scene.finger_body])))
     assert np.linalg.norm(fc) < 1e-3
     assert np.linalg.norm(force) > 0.3  # the sensor itself reads the finger's load
-
-
-def test_constants_of_the_made_trajectory():
-    # guards the fixture's assumptions used above: a visible constant twist
-    assert np.linalg.norm(V_OBJ) * DT < 0.01 and W_OBJ * DT < 0.05
 
 
 def test_compare_metrics_match_a_direct_computation(made, labels):

@@ -235,3 +235,59 @@ def test_part_vertex_flow_matches_finite_differences(scene):
     assert parts.sum() > 500 and set(vg[parts].tolist()) == {
         g for b in scene.object_compound for g in b.geoms}
     np.testing.assert_allclose(flow, fd, atol=0.05, rtol=1e-3)
+
+
+def test_coacd_decomposed_mesh_renders_as_mujoco_draws_it_and_rests(mujoco_render, jit_frame,
+                                                                    tmp_path, monkeypatch):
+    # issue 32: no decomposed mesh was ever rendered. A non-convex U, split by CoACD into
+    # convex parts, drawn by the pure-JAX renderer and by MuJoCo's renderer from the same
+    # MjModel, then left on the table in the C engine.
+    pytest.importorskip("coacd", reason="CoACD is the 'mesh' extra")
+    from contactjax.config import DecompositionConfig
+
+    monkeypatch.setenv("CONTACTJAX_MESH_CACHE", str(tmp_path))
+    parts = []
+    for extents, centre in (((0.5, 2.0, 1.0), (-1.25, 0, 0)), ((2.0, 0.5, 1.0), (0, -0.75, 0)),
+                            ((0.5, 2.0, 1.0), (1.25, 0, 0))):
+        b = trimesh.creation.box(extents)
+        b.apply_translation(centre)
+        parts.append(b)
+    u = trimesh.util.concatenate(parts)
+    assert not u.is_convex
+    cfg = SimConfig(camera=CameraConfig(pos=(0.2, -0.24, 0.3), target=(0.0, 0.02, 0.02)),
+                    objects=(ObjectConfig(kind="mesh", mesh_file="u.stl",
+                                          size_range=(0.06, 0.06),
+                                          decomposition=DecompositionConfig(preprocess="off")),))
+    scene = build_scene(cfg, meshes={0: u})
+    body = scene.object_compound[0]
+    assert len(body.geoms) >= 3
+    assert np.all(scene.model.geom_type[list(body.geoms)] == mujoco.mjtGeom.mjGEOM_MESH)
+    model = copy.deepcopy(scene.model)
+    model.vis.quality.offsamples = 0
+    data = mujoco.MjData(model)
+    data.qpos[:] = model.qpos0
+    a, b = scene.object_qpos_adr[0], scene.object_bodies[0]
+    h = math.radians(35.0) / 2
+    data.qpos[a:a + 7] = (0.1, -0.1, model.body_pos[b, 2], math.cos(h), 0.0, 0.0, math.sin(h))
+    mujoco.mj_forward(model, data)  # the pusher at its reference pose, clear of the U
+    ours, ids, depth = _both(scene, model, data, mujoco_render, jit_frame)
+    info, geom = scene.geoms, np.asarray(ours.geom)
+    ref_obj = (ids >= 0) & (info.role[np.maximum(ids, 0)] == Role.OBJECT)
+    assert ref_obj.sum() > 500  # the U fills a good part of the 160x120 view
+    assert _iou(ref_obj, np.asarray(ours.mask_e)) >= 0.98
+    seen = [g for g in body.geoms if (ids == g).sum() >= 30]
+    assert len(seen) >= 2
+    for g in seen:
+        assert _iou(ids == g, geom == g) >= 0.95, (g, _iou(ids == g, geom == g))
+    same = (ids == geom) & ref_obj
+    interior = np.zeros_like(same)
+    for g in body.geoms:
+        interior |= ndimage.binary_erosion((ids == g) & (geom == g))
+    assert (same & interior).sum() > 200
+    assert np.abs(np.asarray(ours.depth_m) - depth)[same & interior].max() <= 1e-4
+    # it rests: 1.5 s of the C engine with zero controls moves it by under 2 mm and 1 deg
+    q0 = data.qpos[a:a + 7].copy()
+    for _ in range(300):
+        mujoco.mj_step(model, data)
+    np.testing.assert_allclose(data.qpos[a:a + 3], q0[:3], atol=2e-3)
+    assert abs(np.dot(data.qpos[a + 3:a + 7], q0[3:])) > math.cos(math.radians(0.5))
