@@ -39,12 +39,16 @@ from typing import Any
 import jax
 import numpy as np
 
+from contactjax._figures import pyplot, save_png
 from contactjax.config import Config, EvalConfig
 from contactjax.data import device as data_device
 from contactjax.data.windows import start_range
 from contactjax.eval import report
-from contactjax.eval.evaluate import HELD_OUT, LoadedRun, evaluate_run, pool_windows
+from contactjax.eval.evaluate import evaluate_run
 from contactjax.eval.results import RunEvaluation, Variant
+from contactjax.eval.runs import LoadedRun
+from contactjax.eval.splits import HELD_OUT
+from contactjax.eval.windows import pool_windows
 from contactjax.model import api
 from contactjax.model.losses import TERM_NAMES
 from contactjax.model.model import ModelSpec
@@ -114,12 +118,7 @@ def _curve(records: list[dict[str, Any]]) -> tuple[list[int], list[float]]:
 
 def plot_losses(path: Path, records: dict[str, list[dict[str, Any]]]) -> Path:
     """Training and held-out total loss (eq. 20) vs step of each model, as a PNG."""
-    import matplotlib  # pyplot is slow to import: only the report needs it
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(6.5, 4.2))
+    fig, ax = pyplot().subplots(figsize=(6.5, 4.2))
     colors = {"residual": "tab:blue", "blackbox": "tab:orange"}
     for kind, recs in records.items():
         x, y = _curve([r for r in recs if r.get("kind") == "train"])
@@ -130,9 +129,7 @@ def plot_losses(path: Path, records: dict[str, list[dict[str, Any]]]) -> Path:
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return save_png(fig, path, dpi=110)
 
 
 def _fmt(v: Any) -> str:
@@ -313,6 +310,13 @@ def run(config: Config, out: str | Path, *, progress: bool = True,
     # the shipped models see the same held-out trajectories only when the job simulated its own
     shipped = evaluate_shipped(config, out) if own_pools else []
     summary["shipped"] = [ev.run for ev in shipped]
+    _write_report(config, out, summary, evals)
+    return summary
+
+
+def _write_report(config: Config, out: Path, summary: dict[str, Any],
+                  evals: dict[str, RunEvaluation]) -> None:
+    """out/report.md (training sections, then the evaluation's), results.json, summary.json."""
     note = scale_note(config, evals)
     meta = {"device": f"{summary['device']} · jax {summary['jax']}", "date": summary["date"]}
     sections = training_sections(summary) + ([note] if note else [])
@@ -320,7 +324,6 @@ def run(config: Config, out: str | Path, *, progress: bool = True,
                         title=f"contactjax main job: `{summary['name']}`",
                         extra={"job": {k: summary[k] for k in ("name", "timings_s")}})
     (out / "summary.json").write_text(json.dumps(summary, indent=2, default=str))
-    return summary
 
 
 # ---------------------------------------------------------------------------- command

@@ -1,4 +1,5 @@
-"""The evaluation report: aggregation over seeds, targets, a markdown table, plots, videos, JSON.
+"""The evaluation report: aggregation over seeds, targets, a markdown table, plots, JSON, and
+the videos of `video`.
 
 Input is a list of `results.RunEvaluation`s (from `contactjax.eval.evaluate`). Each row names
 its rollout by fields (`results.Variant`: the model kind whose latent space it is, the gate of
@@ -19,8 +20,10 @@ from typing import Any
 
 import numpy as np
 
+from contactjax._figures import pyplot, save_png
 from contactjax.eval.results import Aggregate, AggregateRow, RunEvaluation, Variant, check_horizons
 from contactjax.eval.stats import t_interval
+from contactjax.eval.video import write_videos
 
 SPLIT_TITLES = {"in_distribution": "In distribution (held-out trajectories, training ranges)",
                 "ood": "Out of distribution (objects and frictions outside the training ranges)",
@@ -149,6 +152,31 @@ def _cell(mean: float, lo: float, hi: float) -> str:
     return f"{_fmt(mean)} [{_fmt(lo)}, {_fmt(hi)}]"
 
 
+def _at(entry: AggregateRow | None, metric: str, i: int) -> tuple | None:
+    """(mean, lo, hi, seeds) of a metric at horizon i of an aggregate row, or None."""
+    if entry is None or metric not in entry.per_horizon:
+        return None
+    e = entry.per_horizon[metric]
+    return e["mean"][i], e["lo"][i], e["hi"][i], e["n"]
+
+
+def _ratio_row(name: str, a: tuple | None, b: tuple | None) -> dict[str, Any]:
+    """The target row "a <= 0.7 x b with non-overlapping intervals" (`_at` values)."""
+    if a is None or b is None or a[0] is None or b[0] is None:
+        return {"target": name, "measured": "not measured", "status": "n/a", "note": ""}
+    ratio = a[0] / b[0] if b[0] > 0 else math.inf
+    n = min(a[3], b[3])
+    measured = f"{_cell(*a[:3])} vs {_cell(*b[:3])} (ratio {_fmt(ratio)})"
+    if n < 2:
+        status, note = ("n/a", f"{n} seed: no interval, ratio only "
+                        f"({'meets' if ratio <= 0.7 else 'misses'} 0.7)")
+    else:
+        apart = a[2] < b[1]
+        status = "pass" if ratio <= 0.7 and apart else "fail"
+        note = f"{n} seeds; intervals {'do not overlap' if apart else 'overlap'}"
+    return {"target": name, "measured": measured, "status": status, "note": note}
+
+
 def check_targets(agg: Aggregate, *, split: str = "in_distribution",
                   model: str = "residual", baseline: str = "blackbox",
                   t_mask_s: float = 1.0, t_probe_s: float = 1.0) -> list[dict[str, Any]]:
@@ -167,12 +195,6 @@ def check_targets(agg: Aggregate, *, split: str = "in_distribution",
     rows: list[dict[str, Any]] = []
     hs = agg.horizons_s
     mod, base = agg.row(split, Variant(model)), agg.row(split, Variant(baseline))
-
-    def per_h(entry, metric, i):
-        if entry is None or metric not in entry.per_horizon:
-            return None
-        e = entry.per_horizon[metric]
-        return e["mean"][i], e["lo"][i], e["hi"][i], e["n"]
 
     def threshold_row(name, val, ok_fn, note=""):
         if val is None:
@@ -195,31 +217,16 @@ def check_targets(agg: Aggregate, *, split: str = "in_distribution",
     for metric, label in (("latent_err", "raw"), ("latent_err_rel", "scale-normalised"),
                           ("latent_err_rel_contact", "scale-normalised, times in contact"),
                           ("latent_err_rel_free", "scale-normalised, times in free motion")):
-        a, b = per_h(mod, metric, last), per_h(base, metric, last)
         name = (f"{model} latent rollout error ({label}) at {hs[last]:.3g} s <= 0.7 x "
                 f"{baseline}'s, non-overlapping 95% CIs")
-        if a is None or b is None or a[0] is None or b[0] is None:
-            rows.append({"target": name, "measured": "not measured", "status": "n/a",
-                         "note": ""})
-            continue
-        ratio = a[0] / b[0] if b[0] > 0 else math.inf
-        n = min(a[3], b[3])
-        measured = f"{_cell(*a[:3])} vs {_cell(*b[:3])} (ratio {_fmt(ratio)})"
-        if n < 2:
-            status, note = ("n/a", f"{n} seed: no interval, ratio only "
-                            f"({'meets' if ratio <= 0.7 else 'misses'} 0.7)")
-        else:
-            apart = a[2] < b[1]
-            status = "pass" if ratio <= 0.7 and apart else "fail"
-            note = f"{n} seeds; intervals {'do not overlap' if apart else 'overlap'}"
-        rows.append({"target": name, "measured": measured, "status": status, "note": note})
+        rows.append(_ratio_row(name, _at(mod, metric, last), _at(base, metric, last)))
 
     i_mask = horizon_index(hs, t_mask_s)
     threshold_row(f"{model}: object-mask IoU >= 0.7 at {hs[i_mask]:.3g} s",
-                  per_h(mod, "iou_e", i_mask), lambda v: v >= 0.7)
+                  _at(mod, "iou_e", i_mask), lambda v: v >= 0.7)
     i_probe = horizon_index(hs, t_probe_s)
     threshold_row(f"{model}: probe object-position error <= 1 cm at {hs[i_probe]:.3g} s",
-                  per_h(mod, "object_pos_cm", i_probe), lambda v: v <= 1.0)
+                  _at(mod, "object_pos_cm", i_probe), lambda v: v <= 1.0)
     return rows
 
 
@@ -237,6 +244,41 @@ def _table_horizons(hs: Sequence[float], wanted: Sequence[float] = (0.25, 0.5, 1
     return sorted({i for i in idx if i > 0} | {last})
 
 
+def _split_section(agg: Aggregate, split: str, idx: Sequence[int]) -> list[str]:
+    """The markdown lines of one split: seeds, the per-horizon table at horizons idx, the
+    scalar table."""
+    hs, rows = agg.horizons_s, agg.split_rows(split)
+    lines = ["", f"## {SPLIT_TITLES.get(split, split)}", ""]
+    lines.append("Seeds per model: " + ", ".join(f"{r.variant.label}: {r.n_seeds}"
+                                                 for r in rows) +
+                 (" (1 seed: no interval)" if min(r.n_seeds for r in rows) < 2 else ""))
+    lines += ["", "| model | metric | " + " | ".join(f"{hs[i]:.3g} s" for i in idx) + " |",
+              "|---|---|" + "---|" * len(idx)]
+    for metric in TABLE_METRICS:
+        label, unit, _ = METRICS[metric]
+        for r in rows:
+            if metric not in r.per_horizon:
+                continue
+            m = r.per_horizon[metric]
+            cells = [_cell(m["mean"][i], m["lo"][i], m["hi"][i]) for i in idx]
+            div = r.scalars.get("diverged_fraction", {}).get("mean")
+            if div is not None and div >= 1.0:  # say why there is no value
+                cells = ["diverged" if c == "n/a" else c for c in cells]
+            lines.append(f"| {r.variant.label} | {label}{f' ({unit})' if unit else ''} | " +
+                         " | ".join(cells) + " |")
+    lines += ["", "| model | " + " | ".join(SCALAR_LABELS) + " |",
+              "|---|" + "---|" * len(SCALAR_LABELS)]
+    for r in rows:
+        cells = []
+        for k in SCALAR_LABELS:
+            s = r.scalars.get(k)
+            cells.append(_cell(s["mean"], s["lo"], s["hi"]) if s else "")
+        lines.append(f"| {r.variant.label} | " + " | ".join(cells) + " |")
+    lines += ["", "Scalar columns: " + "; ".join(f"{k} = {v}" for k, v in
+                                                SCALAR_LABELS.items()) + "."]
+    return lines
+
+
 def markdown_report(agg: Aggregate, targets: Sequence[Mapping[str, Any]],
                     meta: Mapping[str, Any], plots: Mapping[str, str], videos: Sequence[str],
                     *, title: str = "contactjax evaluation report",
@@ -246,8 +288,7 @@ def markdown_report(agg: Aggregate, targets: Sequence[Mapping[str, Any]],
     `sections`: markdown placed after the header facts and before the evaluation (the main
     job's training tables).
     """
-    hs = agg.horizons_s
-    idx = _table_horizons(hs)
+    idx = _table_horizons(agg.horizons_s)
     lines = [f"# {title}", ""]
     for k, v in meta.items():
         lines.append(f"- **{k}**: {v}")
@@ -260,35 +301,7 @@ def markdown_report(agg: Aggregate, targets: Sequence[Mapping[str, Any]],
     for r in targets:
         lines.append(f"| {r['target']} | {r['measured']} | **{r['status']}** | {r['note']} |")
     for split in agg.splits:
-        rows = agg.split_rows(split)
-        lines += ["", f"## {SPLIT_TITLES.get(split, split)}", ""]
-        lines.append("Seeds per model: " + ", ".join(f"{r.variant.label}: {r.n_seeds}"
-                                                     for r in rows) +
-                     (" (1 seed: no interval)" if min(r.n_seeds for r in rows) < 2 else ""))
-        lines += ["", "| model | metric | " + " | ".join(f"{hs[i]:.3g} s" for i in idx) + " |",
-                  "|---|---|" + "---|" * len(idx)]
-        for metric in TABLE_METRICS:
-            label, unit, _ = METRICS[metric]
-            for r in rows:
-                if metric not in r.per_horizon:
-                    continue
-                m = r.per_horizon[metric]
-                cells = [_cell(m["mean"][i], m["lo"][i], m["hi"][i]) for i in idx]
-                div = r.scalars.get("diverged_fraction", {}).get("mean")
-                if div is not None and div >= 1.0:  # say why there is no value
-                    cells = ["diverged" if c == "n/a" else c for c in cells]
-                lines.append(f"| {r.variant.label} | {label}{f' ({unit})' if unit else ''} | " +
-                             " | ".join(cells) + " |")
-        lines += ["", "| model | " + " | ".join(SCALAR_LABELS) + " |",
-                  "|---|" + "---|" * len(SCALAR_LABELS)]
-        for r in rows:
-            cells = []
-            for k in SCALAR_LABELS:
-                s = r.scalars.get(k)
-                cells.append(_cell(s["mean"], s["lo"], s["hi"]) if s else "")
-            lines.append(f"| {r.variant.label} | " + " | ".join(cells) + " |")
-        lines += ["", "Scalar columns: " + "; ".join(f"{k} = {v}" for k, v in
-                                                    SCALAR_LABELS.items()) + "."]
+        lines += _split_section(agg, split, idx)
     if plots:
         lines += ["", "## Plots", ""]
         for name, path in plots.items():
@@ -322,16 +335,11 @@ def plot_metric(agg: Aggregate, split: str, metric: str, path: str | Path) -> Pa
     Right: the same means together with the classical baselines fitted in each model's latent
     space (no bands; log scale when the values span more than two decades).
     """
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
     hs = np.asarray(agg.horizons_s)
     label, unit, lower = METRICS.get(metric, (metric, "", True))
     entries = {r.variant: r.per_horizon[metric] for r in agg.split_rows(split)
                if metric in r.per_horizon}
-    fig, axes = plt.subplots(1, 2, figsize=(10.0, 3.8), dpi=110)
+    fig, axes = pyplot().subplots(1, 2, figsize=(10.0, 3.8), dpi=110)
     for panel, ax in enumerate(axes):
         shown = []
         for var, m in entries.items():
@@ -356,100 +364,7 @@ def plot_metric(agg: Aggregate, split: str, metric: str, path: str | Path) -> Pa
     axes[0].set_ylabel(f"{label}{f' ({unit})' if unit else ''}", fontsize=8)
     fig.suptitle(f"{SPLIT_TITLES.get(split, split).split(' (')[0]}: {label}", fontsize=9)
     fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path)
-    plt.close(fig)
-    return path
-
-
-# ---------------------------------------------------------------------------- videos
-
-
-def flow_to_rgb(flow: np.ndarray, max_mag: float) -> np.ndarray:
-    """HSV-wheel colour coding of flow (hue = direction, value = |flow| / max_mag), uint8.
-
-    The usual optical-flow visualisation (Baker et al., IJCV 2011). flow: [..., 2] -> [..., 3].
-    """
-    flow = np.asarray(flow, np.float64)
-    mag = np.hypot(flow[..., 0], flow[..., 1])
-    h = (np.arctan2(flow[..., 1], flow[..., 0]) / (2 * np.pi)) % 1.0
-    v = np.clip(mag / max(max_mag, 1e-9), 0.0, 1.0)
-    # HSV -> RGB with s = 1 (Smith 1978)
-    i = np.floor(h * 6.0).astype(int) % 6
-    f = h * 6.0 - np.floor(h * 6.0)
-    p, q, t = np.zeros_like(v), v * (1 - f), v * f
-    choices = [(v, t, p), (q, v, p), (p, v, t), (p, q, v), (t, p, v), (v, p, q)]
-    rgb = np.zeros(flow.shape[:-1] + (3,))
-    for k, (r, g, b) in enumerate(choices):
-        sel = i == k
-        rgb[sel] = np.stack([r[sel], g[sel], b[sel]], axis=-1)
-    return np.round(rgb * 255).astype(np.uint8)
-
-
-def _gray(mask: np.ndarray) -> np.ndarray:
-    m = np.clip(np.asarray(mask, np.float64), 0.0, 1.0)
-    return np.repeat(np.round(m * 255).astype(np.uint8)[..., None], 3, axis=-1)
-
-
-def rollout_frames(rgb: np.ndarray, gt: Mapping[str, np.ndarray], pred: Mapping[str, np.ndarray],
-                   *, scale: int = 2, times_s: Sequence[float] | None = None) -> np.ndarray:
-    """Video frames comparing ground truth (top row) and a decoded rollout (bottom row).
-
-    Args:
-      rgb: [T, Hh, Wh, 3] float in [0, 1] (or uint8): the camera image at each window time.
-      gt, pred: {"mask_m", "mask_e": [T, Hh, Wh] in [0, 1] (pred: probabilities),
-        "flow_m", "flow_e": [T, Hh, Wh, 2] px per window interval}.
-      scale: nearest-neighbour upscaling for legibility.
-      times_s: [T] seconds after t_0, written on each frame with the row labels (None: no text).
-
-    Returns:
-      [T, 2 Hh scale, 5 Wh scale, 3] uint8; the bottom-left panel repeats the image at t_0
-      (the only image the rollout saw).
-    """
-    rgb = np.asarray(rgb)
-    rgb8 = rgb if rgb.dtype == np.uint8 else np.round(np.clip(rgb, 0, 1) * 255).astype(np.uint8)
-    flows = np.concatenate([np.asarray(gt["flow_m"]), np.asarray(gt["flow_e"])])
-    mag = np.hypot(flows[..., 0], flows[..., 1])
-    top = float(np.percentile(mag[mag > 0], 99)) if np.any(mag > 0) else 1.0
-    out = []
-    for t in range(rgb8.shape[0]):
-        rows = []
-        for src, first in ((gt, rgb8[t]), (pred, rgb8[0])):
-            panels = [first, _gray(src["mask_m"][t]), _gray(src["mask_e"][t]),
-                      flow_to_rgb(src["flow_m"][t], top), flow_to_rgb(src["flow_e"][t], top)]
-            rows.append(np.concatenate(panels, axis=1))
-        frame = np.concatenate(rows, axis=0)
-        frame = np.repeat(np.repeat(frame, scale, axis=0), scale, axis=1)
-        if times_s is not None:
-            frame = _label(frame, ("truth", f"rollout t={times_s[t]:.2f}s"))
-        out.append(frame)
-    return np.stack(out)
-
-
-def _label(frame: np.ndarray, labels: Sequence[str]) -> np.ndarray:
-    """Writes one label at the top left of each horizontal half of the frame (PIL's font)."""
-    from PIL import Image, ImageDraw
-
-    img = Image.fromarray(frame)
-    draw = ImageDraw.Draw(img)
-    h = frame.shape[0] // len(labels)
-    for i, text in enumerate(labels):
-        draw.text((2, i * h + 1), text, fill=(255, 255, 0))
-    return np.asarray(img)
-
-
-def write_video(path: str | Path, frames: np.ndarray, fps: float = 10.0) -> Path:
-    """Writes uint8 frames [T, H, W, 3] as a GIF (or MP4 when imageio's ffmpeg plugin exists)."""
-    import imageio.v3 as iio
-
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    if path.suffix == ".gif":
-        iio.imwrite(path, frames, duration=1000.0 / fps, loop=0)
-    else:
-        iio.imwrite(path, frames, fps=fps)
-    return path
+    return save_png(fig, path)
 
 
 # ---------------------------------------------------------------------------- everything
@@ -468,18 +383,6 @@ def _json_safe(obj: Any) -> Any:
         return None if math.isnan(obj) else ("inf" if obj > 0 else "-inf")
     return obj
 
-
-def write_videos(out_dir: str | Path, runs: Sequence[RunEvaluation]) -> list[Path]:
-    """videos/rollout_<kind>.gif of the first run of each model kind that has a video payload."""
-    out, seen = [], set()
-    for r in runs:
-        if r.video is None or r.kind in seen:
-            continue
-        seen.add(r.kind)
-        frames = rollout_frames(r.video["rgb"], r.video["gt"], r.video["pred"], scale=3,
-                                times_s=r.horizons_s)
-        out.append(write_video(Path(out_dir) / "videos" / f"rollout_{r.kind}.gif", frames))
-    return out
 
 
 def write_report(out_dir: str | Path, runs: Sequence[RunEvaluation], *,
@@ -533,6 +436,5 @@ def write_report(out_dir: str | Path, runs: Sequence[RunEvaluation], *,
     return paths
 
 
-__all__ = ["METRICS", "SPLIT_TITLES", "aggregate", "check_targets", "flow_to_rgb",
-           "horizon_index", "markdown_report", "plot_metric", "rollout_frames", "write_report",
-           "write_video", "write_videos"]
+__all__ = ["METRICS", "SPLIT_TITLES", "aggregate", "check_targets", "horizon_index",
+           "markdown_report", "plot_metric", "write_report"]

@@ -27,19 +27,14 @@ returns the metrics of `compare`:
 pixels missed per visible frame, and the frames whose perceived mask is empty while the object
 is visible).
 
-    python -m contactjax.perception.validate [--size small|full] [--noise none,kinect]
-                                             [--res 32,64] [--out FILE.json]
-    python -m contactjax.perception.validate --datasets SRC RELABELLED [--out FILE.json]
+`benchmarks/bench_perception_labels.py` (`contactjax bench --only perception_labels`) runs
+`validate` for each noise preset and image size and tabulates `goal_rows`, or, with
+`--datasets SRC RELABELLED`, runs `compare_datasets`.
 """
 
 from __future__ import annotations
 
-import argparse
-import json
-import sys
 import time
-from collections.abc import Sequence
-from pathlib import Path
 from typing import Any
 
 import jax
@@ -52,9 +47,7 @@ from contactjax.config import (
     DepthNoiseConfig,
     PerceptionConfig,
     RenderConfig,
-    depth_noise_preset,
     from_dict,
-    perception_preset,
 )
 from contactjax.data import shards as sh
 from contactjax.perception import icp as icp_mod
@@ -341,57 +334,3 @@ def goal_rows(results: dict[str, dict[str, Any]]) -> list[dict[str, Any]]:
         rows.append(row)
     return rows
 
-
-def _table(rows: list[dict[str, Any]]) -> str:
-    cols = list(dict.fromkeys(k for r in rows for k in r))
-    cell = lambda v: f"{v:.4g}" if isinstance(v, float) else str(v)  # noqa: E731
-    cells = [[cell(r.get(c, "")) for c in cols] for r in rows]
-    w = [max(len(c), *(len(x[i]) for x in cells)) for i, c in enumerate(cols)]
-    line = lambda xs: "  ".join(x.ljust(n) for x, n in zip(xs, w, strict=True))  # noqa: E731
-    return "\n".join([line(cols), line(["-" * n for n in w]), *map(line, cells)])
-
-
-def main(argv: Sequence[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m contactjax.perception.validate",
-                                description=__doc__.split("\n")[0])
-    p.add_argument("--size", choices=sorted(SIZES), default="small")
-    p.add_argument("--noise", default="none,kinect",
-                   help="comma-separated noise presets (none, kinect)")
-    p.add_argument("--res", default="64",
-                   help="comma-separated image sizes (square), e.g. 32,64 (default 64)")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--datasets", nargs=2, type=Path, default=None, metavar=("SRC", "RELABELLED"),
-                   help="instead: compare a dataset relabelled by `contactjax label "
-                        "--from-dataset SRC` with SRC's analytic masks")
-    p.add_argument("--out", type=Path, default=None, help="write the JSON here")
-    args = p.parse_args(argv)
-    if args.datasets is not None:
-        out: dict[str, Any] = {"source": str(args.datasets[0]),
-                               "relabelled": str(args.datasets[1]),
-                               **compare_datasets(*args.datasets)}
-        print(json.dumps(out, indent=2))
-    else:
-        try:
-            sizes = [int(r) for r in args.res.split(",") if r.strip()]
-            settings = [(name, depth_noise_preset(name), perception_preset(name))
-                        for name in [s.strip() for s in args.noise.split(",") if s.strip()]]
-        except ValueError as e:
-            print(f"validate: error: {e}", file=sys.stderr)
-            return 2
-        results = {}
-        for res in sizes:
-            config = validation_config(args.size, res)
-            for name, noise, pcfg in settings:
-                key = name if res == 64 else f"{name}@{res}"
-                results[key] = validate(config, pcfg, noise, config.data.n_traj, args.seed)
-        print(_table(goal_rows(results)))
-        out = {"size": args.size, "seed": args.seed, "resolutions": sizes, "goals": GOALS,
-               "results": results}
-    if args.out is not None:
-        args.out.parent.mkdir(parents=True, exist_ok=True)
-        args.out.write_text(json.dumps(out, indent=2))
-    return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())
