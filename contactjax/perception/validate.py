@@ -35,6 +35,7 @@ is visible).
 from __future__ import annotations
 
 import time
+from pathlib import Path
 from typing import Any
 
 import jax
