@@ -8,10 +8,13 @@ contact agreement, with noise-free depth and with Kinect-like noise, against the
 metric of `validate.compare` ("results") and the goals. It measures accuracy, not speed.
 
     python benchmarks/bench_perception_labels.py [--size small|full] [--noise none,kinect]
-        [--seed S] [--out FILE]
+        [--res 32,64] [--seed S] [--out FILE]
+    python benchmarks/bench_perception_labels.py --datasets SRC RELABELLED [--out FILE]
 
-`--size small`: 8 trajectories x 40 frames; `full`: 64 x 100 (64x64 frames, the default
-pusher + box scene; `validate.validation_config`).
+`--size small`: 8 trajectories x 40 frames; `full`: 64 x 100 (the default pusher + box scene
+at each `--res`, `validate.validation_config`; a row per noise preset and size). `--datasets`
+instead scores a dataset relabelled by `contactjax label --from-dataset SRC` against SRC's
+analytic masks (`validate.compare_datasets`).
 """
 
 from __future__ import annotations
@@ -43,25 +46,43 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     p.add_argument("--noise", default="none,kinect",
                    help="comma-separated depth-noise presets (default none,kinect)")
     p.add_argument("--seed", type=int, default=0, help="simulation and noise seed (default 0)")
+    p.add_argument("--res", default="64",
+                   help="comma-separated image sizes (square), e.g. 32,64 (default 64)")
+    p.add_argument("--datasets", nargs=2, type=Path, default=None, metavar=("SRC", "RELABELLED"),
+                   help="instead: compare a dataset relabelled by `contactjax label "
+                        "--from-dataset SRC` with SRC's analytic masks")
     args = p.parse_args(argv)
-    try:
-        names = _noise_names(args.noise)
-    except ValueError as e:
-        p.error(str(e))
     from contactjax.config import depth_noise_preset, perception_preset
     from contactjax.perception import validate as V
 
+    if args.datasets is not None:
+        out = V.compare_datasets(*args.datasets)
+        row = {"source": str(args.datasets[0]), "relabelled": str(args.datasets[1]),
+               **{k: v for k, v in out.items() if not isinstance(v, dict | list)}}
+        return C.report("perception_labels (relabelled dataset)", [row], args.out,
+                        extra={"comparison": out})
+    try:
+        names = _noise_names(args.noise)
+        sizes = [int(r) for r in args.res.split(",") if r.strip()]
+    except ValueError as e:
+        p.error(str(e))
     size = C.resolve_size(args.size)
-    config = V.validation_config(size)
-    results = {name: V.validate(config, perception_preset(name), depth_noise_preset(name),
-                                config.data.n_traj, args.seed) for name in names}
-    notes = [f"{config.data.n_traj} trajectories x {config.data.n_frames} frames, "
-             f"{config.render.width}x{config.render.height}, seed {args.seed}",
+    results = {}
+    for res in sizes:
+        config = V.validation_config(size, res)
+        for name in names:
+            key = name if res == 64 else f"{name}@{res}"
+            results[key] = V.validate(config, perception_preset(name), depth_noise_preset(name),
+                                      config.data.n_traj, args.seed)
+    notes = [f"{config.data.n_traj} trajectories x {config.data.n_frames} frames at "
+             f"{', '.join(f'{r}x{r}' for r in sizes)} (rows named NOISE@RES below 64x64), "
+             f"seed {args.seed}",
              "goals (validate.GOALS): " + "; ".join(
                  f"{k}: " + ", ".join(f"{m} {v}" for m, v in g.items())
                  for k, g in V.GOALS.items())]
     return C.report("perception_labels", V.goal_rows(results), args.out, notes=notes,
-                    extra={"size": size, "goals": V.GOALS, "results": results})
+                    extra={"size": size, "resolutions": sizes, "goals": V.GOALS,
+                           "results": results})
 
 
 if __name__ == "__main__":

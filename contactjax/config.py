@@ -1072,7 +1072,8 @@ class DepthNoiseConfig:
       std lateral_native_px * fy / native_fy_px pixels of this image (a sensor with focal length
       native_fy_px jitters edges by lateral_native_px of its own pixels; Nguyen et al.: ~0.8).
     dropout: each pixel is lost with probability `dropout`, an edge pixel with `edge_dropout`;
-      `n_holes` discs of radius hole_radius_px per frame are lost too.
+      `n_holes` discs of radius hole_radius_px per frame are lost too; hole_radius_px is in
+      pixels of an image ref_height_px high and follows the image size (H / ref_height_px).
     quantisation: disparity steps of a structured-light sensor, a depth step of
       disparity_step_per_m * z^2 metres (Khoshelham & Elberink 2012: 1/8 px of disparity at
       b f = 0.075 m * 585 px gives 0.00285), then uniform steps of quant_step_m (a uint16 depth
@@ -1092,6 +1093,7 @@ class DepthNoiseConfig:
     hole_radius_px: float = 1.0
     disparity_step_per_m: float = 0.0
     quant_step_m: float = 0.0
+    ref_height_px: int = 64
 
     def __post_init__(self):
         o = "DepthNoiseConfig"
@@ -1109,6 +1111,7 @@ class DepthNoiseConfig:
         _check_range(o, "hole_radius_px", self.hole_radius_px, 0.0, 1e3)
         _check_range(o, "disparity_step_per_m", self.disparity_step_per_m, 0.0, 1.0)
         _check_range(o, "quant_step_m", self.quant_step_m, 0.0, 1.0)
+        _check_int(o, "ref_height_px", self.ref_height_px, 1, 1 << 16)
 
 
 @dataclass(frozen=True)
@@ -1127,7 +1130,18 @@ class PerceptionConfig:
       (more object pixels than max_points are subsampled evenly).
       point_weight adds that fraction of the point-to-point cost to point-to-plane (it keeps
       directions that no visible plane constrains determined).
+    Normals (pointcloud.grid_normals): a pixel's normal is the mean of its grid quadrants',
+      kept where at least normal_min_quadrants of them have both neighbours on the surface and
+      every two agree within normal_agree_deg. A single quadrant (the default) can give a
+      pixel at a box's corner a normal that mixes two faces; two quadrants within 10 deg give
+      exact normals on noise-free depth, but the defaults gave the better flow labels over the
+      validation set, with Kinect-like noise too (benchmarks/RESULTS.md).
     Pre-scan: prescan_frames noisy frames of the empty workspace, per-pixel median.
+    Pixels: window_px and min_cluster_px are given for an image ref_height_px high (the
+      defaults were chosen at 64x64) and follow the image size: `at_height(H)` gives window_px
+      * H / ref_height_px and min_cluster_px * (H / ref_height_px)^2 (a length and an area),
+      rounded, as the labeller uses them. At 32x32 the unscaled 4-pixel minimum dropped the
+      small fragments that a box's faces split into, ~3 of its ~24 pixels (issue 32).
     chunk: frames (and frame pairs) labelled per vectorized step (bounds memory).
     Contact (recordings): |F_c| > contact_threshold_n, the finger's acceleration from its
       dynamics model without contact ("model") or from frame-rate finite differences ("fd");
@@ -1150,10 +1164,25 @@ class PerceptionConfig:
     max_dist_m: float = 0.02
     min_points: int = 6
     point_weight: float = 0.05
+    normal_agree_deg: float = 20.0
+    normal_min_quadrants: int = 1
     prescan_frames: int = 16
     chunk: int = 1024
     contact_accel: str = "model"
     contact_threshold_n: float = 0.1
+    ref_height_px: int = 64
+
+    def at_height(self, height_px: int) -> PerceptionConfig:
+        """These settings for images `height_px` high: the pixel parameters scaled (a window's
+        half-width as a length, a cluster's size as an area), rounded half up, the cluster
+        size at least 1; ref_height_px becomes height_px."""
+        if not isinstance(height_px, int) or isinstance(height_px, bool) or height_px < 1:
+            raise ValueError(f"height_px={height_px!r} is invalid; expected an integer >= 1")
+        s = height_px / self.ref_height_px
+        return dataclasses.replace(
+            self, window_px=min(8, math.floor(self.window_px * s + 0.5)),
+            min_cluster_px=max(1, math.floor(self.min_cluster_px * s * s + 0.5)),
+            ref_height_px=height_px)
 
     def __post_init__(self):
         o = "PerceptionConfig"
@@ -1174,15 +1203,25 @@ class PerceptionConfig:
         _check_range(o, "max_dist_m", self.max_dist_m, 0.0, 10.0, lo_open=True)
         _check_int(o, "min_points", self.min_points, 3, 1 << 20)
         _check_range(o, "point_weight", self.point_weight, 0.0, 1e3)
+        _check_range(o, "normal_agree_deg", self.normal_agree_deg, 0.0, 90.0, lo_open=True)
+        _check_int(o, "normal_min_quadrants", self.normal_min_quadrants, 1, 4)
         _check_int(o, "prescan_frames", self.prescan_frames, 1, 4096)
         _check_int(o, "chunk", self.chunk, 1, 1 << 24)
         _check_choice(o, "contact_accel", self.contact_accel, set(CONTACT_ACCELERATIONS))
         _check_range(o, "contact_threshold_n", self.contact_threshold_n, 0.0, 100.0,
                      lo_open=True)
+        _check_int(o, "ref_height_px", self.ref_height_px, 1, 1 << 16)
 
 
 def depth_noise_preset(name: str) -> DepthNoiseConfig:
-    """'none' (the default: off) or 'kinect' (a Kinect v1-like sensor, see DepthNoiseConfig)."""
+    """'none' (the default: off) or 'kinect' (a Kinect v1-like sensor, see DepthNoiseConfig).
+
+    Where the kinect numbers come from: the axial and lateral noise from Nguyen et al. 2012's
+    measurements and the disparity step from Khoshelham & Elberink 2012 (sources); the
+    dropout (0.5% of pixels, 10% at depth edges) and the one hole of radius 1 px (at 64 rows)
+    per frame are assumptions, neither from a source nor measured on a sensor
+    (tests/perception/test_perception_geometry.py checks that they are applied as stated).
+    """
     if name == "none":
         return DepthNoiseConfig()
     if name == "kinect":

@@ -105,7 +105,8 @@ def _frame(lab: Labeler, depth: Array, qpos: Array, qvel: Array) -> _Frame:
     cfg = lab.cfg
     kin = forward_kinematics(lab.rig, qpos, qvel)
     mv = manipulator_view(lab.rig, kin, depth, cfg.manip_tol_m)
-    cloud = make_cloud(lab.camera, depth, cfg.continuity_m)
+    cloud = make_cloud(lab.camera, depth, cfg.continuity_m, cfg.normal_agree_deg,
+                       cfg.normal_min_quadrants)
     seg = segment_object(cloud, depth, lab.prescan, mv.points, mv.drawn, cfg)
     ps = icp_mod.select_points(seg.mask_e, cloud, cfg.max_points)
     return _Frame(mask_m=mv.mask_m, flow_m=mv.flow_m_px_per_s * lab.frame_dt, mask_e=seg.mask_e,
@@ -196,7 +197,8 @@ def label_trajectories(lab: Labeler, depth_m: Array, joint_qpos: Array, joint_qv
 
 def make_labeler(rig: ManipulatorRig, prescan: Prescan, cfg: PerceptionConfig,
                  frame_dt: float) -> Labeler:
-    """A `Labeler` (checks the pre-scan against the rig's camera).
+    """A `Labeler` (checks the pre-scan against the rig's camera). Its settings are `cfg` at
+    the camera's image height (`PerceptionConfig.at_height`: pixel parameters scaled).
 
     Raises:
       TypeError: cfg is not a PerceptionConfig. ValueError: a bad pre-scan shape or frame_dt.
@@ -206,7 +208,8 @@ def make_labeler(rig: ManipulatorRig, prescan: Prescan, cfg: PerceptionConfig,
     check_depth("prescan.depth_m", prescan.depth_m, rig.rscene.camera, lead=0)
     if not (isinstance(frame_dt, int | float) and frame_dt > 0):
         raise ValueError(f"frame_dt={frame_dt!r} is invalid; expected seconds > 0")
-    return Labeler(rig=rig, prescan=prescan, cfg=cfg, frame_dt=float(frame_dt))
+    return Labeler(rig=rig, prescan=prescan, cfg=cfg.at_height(rig.rscene.camera.height),
+                   frame_dt=float(frame_dt))
 
 
 __all__ = ["Labeler", "PerceptionLabels", "label_trajectories", "make_labeler"]

@@ -22,13 +22,20 @@ returns the metrics of `compare`:
   exact poses, on the analytic mask and clean depth: the part of the flow error that comes
   from finite differences at the frame rate, not from perception.
 
+`compare_datasets(src, relabelled)` measures a dataset relabelled by `contactjax label
+--from-dataset` against its source's analytic masks (the same pooled and per-frame IoU, the
+pixels missed per visible frame, and the frames whose perceived mask is empty while the object
+is visible).
+
 `benchmarks/bench_perception_labels.py` (`contactjax bench --only perception_labels`) runs
-`validate` for each noise preset and tabulates `goal_rows`.
+`validate` for each noise preset and image size and tabulates `goal_rows`, or, with
+`--datasets SRC RELABELLED`, runs `compare_datasets`.
 """
 
 from __future__ import annotations
 
 import time
+from pathlib import Path
 from typing import Any
 
 import jax
@@ -41,17 +48,19 @@ from contactjax.config import (
     DepthNoiseConfig,
     PerceptionConfig,
     RenderConfig,
+    from_dict,
 )
+from contactjax.data import shards as sh
 from contactjax.perception import icp as icp_mod
 from contactjax.perception.contact import contact_from_ft, fd_acceleration, free_acceleration
 from contactjax.perception.flow import Motion, apply, identity_motion, object_flow
-from contactjax.perception.manipulator import make_rig
+from contactjax.perception.manipulator import joint_addresses, make_rig
 from contactjax.perception.noise import noisy_depths
 from contactjax.perception.pipeline import PerceptionLabels, label_trajectories, make_labeler
 from contactjax.perception.pointcloud import (
     depth_to_points,
 )
-from contactjax.perception.relabel import joint_addresses, simulated_prescan
+from contactjax.perception.relabel import simulated_prescan
 from contactjax.render.labels import make_render_scene, render_trajectories
 from contactjax.sim.rollout import simulate
 from contactjax.sim.scene import build_scene
@@ -143,8 +152,9 @@ def compare(pl: PerceptionLabels, truth: dict[str, np.ndarray], ok_traj: np.ndar
       pl: the perception labels [N, T].
       truth: analytic "mask_m", "mask_e" [N, T, H, W] bool, "flow_e" [N, T, H, W, 2] px per
         frame, object body "xpos" [N, T, 3] and "xquat" [N, T, 4], "contact" (the simulator's
-        label), "contact_true" (geometric), "contact_model" and "contact_fd" (F/T labels
-        computed here) [N, T] bool.
+        label), "contact_true" (geometric, or None where there is none: the contact
+        metrics are then "n/a"), "contact_model" and "contact_fd" (F/T labels computed
+        here) [N, T] bool.
       ok_traj: [N] bool, trajectories the simulator did not flag.
 
     Returns:
@@ -157,8 +167,9 @@ def compare(pl: PerceptionLabels, truth: dict[str, np.ndarray], ok_traj: np.ndar
     epe = np.linalg.norm(fe_p - fe_t, axis=-1)
     common = me_t & me_p
     vis = np.asarray(truth["mask_e"]).any(axis=(-2, -1))
-    geo = np.asarray(truth["contact_true"])[ok]
-    agree = {k: float((np.asarray(truth[k])[ok] == geo).mean())
+    # agreement with the geometric contact only where there is one (none: "n/a")
+    geo = None if truth.get("contact_true") is None else np.asarray(truth["contact_true"])[ok]
+    agree = {k: "n/a" if geo is None else float((np.asarray(truth[k])[ok] == geo).mean())
              for k in ("contact", "contact_model", "contact_fd")}
     return {
         "mask_iou": _iou(me_p, me_t), "manip_iou": _iou(mm_p, mm_t),
@@ -167,7 +178,7 @@ def compare(pl: PerceptionLabels, truth: dict[str, np.ndarray], ok_traj: np.ndar
         "flow_mean_px": float(np.linalg.norm(fe_t, axis=-1)[me_t].mean()) if me_t.any()
         else float("nan"),
         **_pose_errors(pl, truth["xpos"], truth["xquat"], vis, ok),
-        "contact_agree": agree, "contact_rate": float(geo.mean()),
+        "contact_agree": agree, "contact_rate": "n/a" if geo is None else float(geo.mean()),
         "object_px_max": int(np.asarray(pl.n_points)[ok].max()),
         "object_px_true_max": int(me_t.sum(axis=(-2, -1)).max()),
         "n_traj": int(ok.sum()), "frames": int(ok.sum() * me_t.shape[1]),
@@ -251,19 +262,63 @@ def _fd_truth_epe(cam, frames, truth, ok, dt: float) -> float:
     return float(err[m].mean()) if m.any() else float("nan")
 
 
-def validation_config(size: str) -> Config:
-    """The validation's Config: default sim, 64x64 frames, SIZES[size] trajectories."""
+def validation_config(size: str, resolution: int = 64) -> Config:
+    """The validation's Config: default sim, resolution x resolution frames, SIZES[size]
+    trajectories."""
     sz = SIZES[size]
-    return Config(render=RenderConfig(width=64, height=64, chunk=1024),
+    return Config(render=RenderConfig(width=resolution, height=resolution, chunk=1024),
                   data=DataConfig(n_traj=sz["n_traj"], n_frames=sz["n_frames"]))
 
 
+def compare_datasets(src_dir: str | Path, relabelled_dir: str | Path) -> dict[str, Any]:
+    """The object masks of a relabelled dataset against its source's analytic ones.
+
+    Args:
+      src_dir: a dataset of `contactjax generate`; relabelled_dir: `contactjax label
+        --from-dataset src_dir` of it.
+
+    Returns:
+      {"mask_iou": {"pooled", "frame_mean"}, "frames", "visible_frames", "object_px_mean"
+      (analytic pixels per visible frame), "missed_px_per_visible_frame",
+      "extra_px_per_visible_frame", "empty_where_visible"} over the trajectories the simulator
+      did not flag, both splits.
+
+    Raises:
+      FileNotFoundError / ManifestMismatchError / CorruptShardError: as the dataset reader.
+    """
+    src = sh.load_manifest(Path(src_dir))
+    if src is None:
+        raise FileNotFoundError(f"{Path(src_dir) / sh.MANIFEST}: no dataset manifest here")
+    config = from_dict(Config, src["config"])
+    truth, mine = [], []
+    for split in sh.SPLITS:
+        if src["splits"][split]["n_traj"] == 0:
+            continue
+        for (_, a), (_, b) in zip(sh.open_dataset(src_dir, config, split).records(),
+                                  sh.open_dataset(relabelled_dir, config, split).records(),
+                                  strict=True):
+            ok = a["status"] == 0
+            truth.append(a["mask_e"][ok].astype(bool))
+            mine.append(b["mask_e"][ok].astype(bool))
+    t, m = np.concatenate(truth), np.concatenate(mine)
+    t, m = t.reshape(-1, *t.shape[2:]), m.reshape(-1, *m.shape[2:])
+    vis = t.any(axis=(-2, -1))
+    n_vis = max(int(vis.sum()), 1)
+    return {"mask_iou": _iou(m, t), "frames": int(t.shape[0]), "visible_frames": int(vis.sum()),
+            "object_px_mean": float(t.sum(axis=(-2, -1))[vis].mean()) if vis.any() else 0.0,
+            "missed_px_per_visible_frame": float((t & ~m).sum() / n_vis),
+            "extra_px_per_visible_frame": float((m & ~t).sum() / n_vis),
+            "empty_where_visible": int((vis & ~m.any(axis=(-2, -1))).sum())}
+
+
 def goal_rows(results: dict[str, dict[str, Any]]) -> list[dict[str, Any]]:
-    """One row per noise setting: the measured values next to the issue's goals."""
+    """One row per noise setting (keys "none", "kinect", or "none@32" at another image size):
+    the measured values next to the issue's goals."""
     rows = []
-    for noise, r in results.items():
+    for name, r in results.items():
+        noise, _, res = name.partition("@")
         g = GOALS.get(noise, {})
-        row = {"noise": noise, "mask_iou": r["mask_iou"]["pooled"],
+        row = {"noise": noise, "res": res or "64", "mask_iou": r["mask_iou"]["pooled"],
                "mask_iou_frame": r["mask_iou"]["frame_mean"],
                "manip_iou": r["manip_iou"]["pooled"], "flow_epe_px": r["flow_epe_px"],
                "epe_common_px": r["flow_epe_common_px"], "pose_mm": r["pose_mm"]["mean"],
@@ -279,3 +334,4 @@ def goal_rows(results: dict[str, dict[str, Any]]) -> list[dict[str, Any]]:
                                 and row["pose_deg"] <= g["pose_deg"])
         rows.append(row)
     return rows
+
