@@ -79,6 +79,10 @@ CONTROL_PRESETS = {
     "quick": ControlPreset(episodes=4, time_limit_frames=60, batch=4, gifs=1,
                            planner=PlannerConfig(horizon=4, action_repeat=3, samples=32,
                                                  elites=4, iterations=3, grad_iterations=5)),
+    # the full evaluation sets with the planners' defaults, for the models of the cpu preset
+    "cpu": ControlPreset(episodes=TaskConfig().episodes,
+                         time_limit_frames=TaskConfig().time_limit_frames, batch=16, gifs=2,
+                         planner=PlannerConfig()),
     # TaskConfig's and PlannerConfig's own defaults
     "paper": ControlPreset(episodes=TaskConfig().episodes,
                            time_limit_frames=TaskConfig().time_limit_frames, batch=16, gifs=2,
