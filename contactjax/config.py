@@ -597,8 +597,9 @@ class LossWeights:
     flow_e: float = 1.0
     contact: float = 1.0
     dynamics: float = 1.0
-    # Not a term of eq. 20: the resting-object prior of staged training's latent stage
-    # (StagedConfig), the mean squared dx_e/dt at frames where nothing touches a resting object.
+    # Not a term of eq. 20: staged training's resting-object prior (StagedConfig), where an
+    # object rests untouched: in the autoencoder stage x_e's change between window times
+    # (over x_e's variance), in the latent stage dx_e/dt over one window interval.
     rest: float = 0.0
 
     def __post_init__(self):

@@ -307,6 +307,28 @@ def sample_batch(pool: Pool, key: PRNGKey, config: Config | DataConfig) -> Batch
         return gather_windows(pool, traj, t0, config)
 
 
+def _still(flow: Array, contact: Array, flow_px: Array | float) -> Array:
+    """Untouched (contact label 0) and slower than flow_px: flow [..., Hh, Wh, 2]."""
+    speed = jnp.sqrt(jnp.sum(jnp.square(flow.astype(jnp.float32)), axis=-1))
+    return (jnp.max(speed, axis=(-2, -1)) < flow_px) & (contact < 0.5)
+
+
+def rest_labels(pool: Pool, flow_px: float) -> Array:
+    """[N, T] float32: 1 where the object rests untouched, i.e. the contact label is 0 and its
+    largest analytic flow over the frame's pixels is below `flow_px` pixels per frame.
+
+    An object out of view has no flow and counts as resting when untouched.
+    """
+    return _still(pool.flow_e, pool.contact, flow_px).astype(jnp.float32)
+
+
+def batch_rest(batch: Batch, flow_px: float) -> Array:
+    """[B, H+1] float32: `rest_labels` at a Batch's window times (its flow is per window
+    interval of S frames, so the bound is S * flow_px there)."""
+    S = batch.u.shape[1] // (batch.contact.shape[1] - 1)
+    return _still(batch.flow_e, batch.contact, flow_px * S).astype(jnp.float32)
+
+
 def pool_counts(pool: Pool) -> dict[str, int | float]:
     """Host summary: trajectories, how many the sim flagged (excluded), object visibility.
 
@@ -320,7 +342,7 @@ def pool_counts(pool: Pool) -> dict[str, int | float]:
             "visible_fraction": float(vis.mean()) if vis.size else 0.0}
 
 
-__all__ = ["Batch", "Pool", "all_windows", "frame_offsets", "frame_stacks", "gather_windows",
-           "label_offsets",
+__all__ = ["Batch", "Pool", "all_windows", "batch_rest", "frame_offsets", "frame_stacks",
+           "gather_windows", "label_offsets", "rest_labels",
            "data_config", "pool_counts", "sample_batch", "sample_indices", "spread_windows",
            "start_range"]

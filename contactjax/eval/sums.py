@@ -19,7 +19,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from contactjax._types import Array, PyTree
-from contactjax.data.windows import Batch
+from contactjax.data.windows import Batch, batch_rest
 from contactjax.eval import metrics as mt
 from contactjax.eval import probes as pr
 from contactjax.model import model as md
@@ -55,15 +55,6 @@ def _weighted_confusion(prob: Array, label: Array, w: Array) -> dict[str, Array]
 REST_FLOW_PX = 0.05  # an untouched object moving less than this (px per frame) rests
 
 
-def rest_mask(batch: Batch, flow_px: float) -> Array:
-    """[B, H+1] float: 1 at window times where the contact label is 0 and the object's largest
-    analytic flow is below flow_px per frame (the batch's flow is per window interval)."""
-    S = batch.u.shape[1] // (batch.contact.shape[1] - 1)
-    speed = jnp.sqrt(jnp.sum(jnp.square(batch.flow_e), axis=-1))
-    still = jnp.max(speed, axis=(-2, -1)) < flow_px * S
-    return (still & (batch.contact < 0.5)).astype(jnp.float32)
-
-
 @functools.partial(jax.jit, static_argnames=("spec", "yaw_symmetry", "rest_flow_px"))
 def rollout_sums(params: PyTree, spec: ModelSpec, batch: Batch, targets: Array | None,
                  x_true: Array, x_hat: Array, probe: pr.LinearProbe | None, valid: Array,
@@ -73,7 +64,8 @@ def rollout_sums(params: PyTree, spec: ModelSpec, batch: Batch, targets: Array |
     targets, probe: the probe's targets [B, H+1, 9] and the probe, or both None (no pose
     errors). valid: [B] 1 for real windows, 0 for the padding of a short last batch.
     yaw_symmetry: the object's `probes.yaw_symmetry` (as the targets were made).
-    rest_flow_px: the resting object's flow bound (`rest_mask`) of "latent_err_rest_e".
+    rest_flow_px: the resting object's flow bound of "latent_err_rest_e"
+      (`data.windows.batch_rest`).
 
     Returns:
       {metric: [H+1] weighted sums, metric + "/w": [H+1] weights, "tp"/"fp"/"fn"/"tn": [H+1],
@@ -98,7 +90,7 @@ def rollout_sums(params: PyTree, spec: ModelSpec, batch: Batch, targets: Array |
     # what the object half does where nothing moves the object (the drift of f_e, eq. 11)
     d = spec.latent_dim
     add("latent_err_rest_e", mt.latent_rollout_error(x_true[..., d:], xs[..., d:]),
-        rest_mask(batch, rest_flow_px))
+        batch_rest(batch, rest_flow_px))
     dec = md.decode(params, spec, xs)
     for s in ("m", "e"):
         r = mt.reconstruction_metrics(dec[f"mask_{s}"], dec[f"flow_{s}"],
@@ -207,4 +199,4 @@ def finish_encoded(acc: dict[str, np.ndarray], latent_scale: float) -> dict[str,
 
 
 __all__ = ["REST_FLOW_PX", "Sums", "encode_times", "encoded_sums", "eval_spec", "finish_encoded",
-           "finish_rollout", "model_rollout", "rest_mask", "rollout_sums"]
+           "finish_rollout", "model_rollout", "rollout_sums"]

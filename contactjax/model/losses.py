@@ -53,6 +53,7 @@ import jax.numpy as jnp
 
 from contactjax._types import Array, PyTree
 from contactjax.config import LossWeights
+from contactjax.data.windows import batch_rest
 from contactjax.model import model
 from contactjax.model.model import ModelSpec
 
@@ -235,21 +236,46 @@ def _reconstruction_terms(params: PyTree, spec: ModelSpec, batch: Batch, x: Arra
         }
 
 
-AUTOENCODER_TERMS = ("mask_m", "mask_e", "flow_m", "flow_e", "contact")
+AUTOENCODER_TERMS = ("mask_m", "mask_e", "flow_m", "flow_e", "contact", "rest")
+
+
+def latent_rest_term(x: Array, rest: Array, latent_dim: int, eps: float = 1e-6) -> Array:
+    """The encoder's resting-object prior: the object half's squared change from each window
+    time to the next where the object rests untouched at both, over the half's variance.
+
+    Args:
+      x: [B, H+1, 2d] encoder latents at the window times.
+      rest: [B, H+1] float in {0, 1}, `data.windows.batch_rest`.
+      latent_dim: d.
+      eps: added to the variance.
+
+    Returns:
+      [] float32: mean over resting steps and the d components of (x_e(t_{i+1}) - x_e(t_i))^2,
+      divided by the (stop-gradient) variance of x_e over the batch, so that shrinking the
+      latents does not lower it; 0 when nothing rests.
+    """
+    x_e = x[..., latent_dim:]
+    w = rest[:, 1:] * rest[:, :-1]
+    step = jnp.mean(jnp.square(x_e[:, 1:] - x_e[:, :-1]), axis=-1)  # [B, H]
+    var = jnp.mean(jnp.var(jax.lax.stop_gradient(x_e).reshape(-1, latent_dim), axis=0))
+    return jnp.sum(w * step) / jnp.maximum(jnp.sum(w), 1.0) / (var + eps)
 
 
 def autoencoder_terms(params: PyTree, spec: ModelSpec, batch: Batch, *,
-                      stats: bool = False) -> dict[str, Array]:
+                      rest_flow_px: float = 0.05, stats: bool = False) -> dict[str, Array]:
     """Eq. 20 without L^d (staged training's first stage): AUTOENCODER_TERMS on a Batch.
 
     Every window time is encoded and decoded (ModelConfig.recon_every is not applied: these
     windows are short); the contact classifier reads stop-gradient latents, whatever
-    ModelConfig.contact_grad says, so the encoder is shaped by the images alone.
+    ModelConfig.contact_grad says, so the encoder is shaped by the images alone. "rest" is
+    `latent_rest_term` (an object resting untouched keeps its latent; its weight is
+    LossWeights.rest) with `data.windows.batch_rest`'s labels at `rest_flow_px`.
 
     Args:
       params: {"autoencoder": ..., "dynamics": {"classifier": ...}} (a full model's params
         also do: the vector field is not read).
       spec, batch: as `loss_terms`.
+      rest_flow_px: the resting object's flow bound (pixels per frame).
       stats: also return "latent_std" and "contact_acc" (see `loss_terms`).
 
     Returns:
@@ -263,6 +289,7 @@ def autoencoder_terms(params: PyTree, spec: ModelSpec, batch: Batch, *,
     c_logits = model.contact_logits(params, spec, jax.lax.stop_gradient(x))
     with jax.named_scope("classifier"):
         terms["contact"] = contact_loss(c_logits, batch.contact)
+    terms["rest"] = latent_rest_term(x, batch_rest(batch, rest_flow_px), spec.latent_dim)
     if stats:
         terms["latent_std"] = jnp.mean(jnp.std(x.reshape(-1, spec.state_dim), axis=0))
         terms["contact_acc"] = jnp.mean(((c_logits > 0) == (batch.contact > 0.5))
@@ -329,7 +356,8 @@ def total_loss(terms: dict[str, Array], weights: LossWeights) -> Array:
 
 __all__ = [
     "AUTOENCODER_TERMS", "LATENT_TERMS", "ROLLOUT_SCALES", "ROLLOUT_TARGETS", "TERM_NAMES",
-    "autoencoder_terms", "contact_loss", "flow_loss", "latent_terms", "loss_terms", "mask_loss",
+    "autoencoder_terms", "contact_loss", "flow_loss", "latent_rest_term", "latent_terms",
+    "loss_terms", "mask_loss",
     "rollout_loss",
     "sigmoid_cross_entropy", "total_loss",
 ]

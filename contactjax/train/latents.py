@@ -21,6 +21,7 @@ from contactjax.data.windows import (
     Pool,
     frame_stacks,
     label_offsets,
+    rest_labels,
     sample_indices,
     start_range,
 )
@@ -64,17 +65,6 @@ class LatentBatch(NamedTuple):
     contact: Array
     rest: Array
     dt: Array
-
-
-def rest_labels(pool: Pool, flow_px: float) -> Array:
-    """[N, T] float32: 1 where the contact label is 0 and the object's largest analytic flow
-    (pixels per frame, over the frame's pixels) is below `flow_px`, else 0.
-
-    An object out of view has no flow and counts as resting when untouched.
-    """
-    speed = jnp.sqrt(jnp.sum(jnp.square(pool.flow_e.astype(jnp.float32)), axis=-1))
-    still = jnp.max(speed, axis=(-2, -1)) < flow_px
-    return (still & (pool.contact == 0)).astype(jnp.float32)
 
 
 def encode_pool(params: PyTree, spec: ModelSpec, pool: Pool, data: DataConfig,
@@ -134,5 +124,5 @@ def sample_latent_windows(lat: LatentPool, key: PRNGKey, data: DataConfig) -> La
     return gather_latent_windows(lat, traj, t0, data)
 
 
-__all__ = ["LatentBatch", "LatentPool", "encode_pool", "gather_latent_windows", "rest_labels",
+__all__ = ["LatentBatch", "LatentPool", "encode_pool", "gather_latent_windows",
            "sample_latent_windows"]

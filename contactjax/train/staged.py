@@ -94,7 +94,8 @@ def autoencoder_config(config: Config) -> Config:
         model=dataclasses.replace(config.model, kind="residual"),
         data=dataclasses.replace(config.data, H=1, batch_size=s.ae_batch_size),
         train=_stage_train(config, s.ae_steps, s.ae_lr, ae_steps=s.ae_steps,
-                           ae_batch_size=s.ae_batch_size, ae_lr=s.ae_lr))
+                           ae_batch_size=s.ae_batch_size, ae_lr=s.ae_lr,
+                           rest_flow_px=s.rest_flow_px))
 
 
 def dynamics_config(config: Config) -> Config:
@@ -131,8 +132,10 @@ def autoencoder_task(config: Config) -> Task:
         return {"autoencoder": p["autoencoder"],
                 "dynamics": {"classifier": p["dynamics"]["classifier"]}}
 
+    flow_px = config.train.staged.rest_flow_px
+
     def terms(params, batch):
-        return losses.autoencoder_terms(params, spec, batch, stats=True)
+        return losses.autoencoder_terms(params, spec, batch, rest_flow_px=flow_px, stats=True)
 
     return Task(init_params=init, loss_terms=terms,
                 sample=lambda pool, key: sample_batch(pool, key, data),

@@ -11,11 +11,11 @@ import pytest
 from _train_helpers import tiny_model_config, tiny_pools
 
 from contactjax.config import Config, StagedConfig, with_overrides
-from contactjax.data.windows import gather_windows
+from contactjax.data.windows import gather_windows, rest_labels
 from contactjax.model import losses, model
 from contactjax.nn import serialize
 from contactjax.train import staged
-from contactjax.train.latents import encode_pool, gather_latent_windows, rest_labels
+from contactjax.train.latents import encode_pool, gather_latent_windows
 from contactjax.train.signals import StopFlag
 
 
@@ -203,3 +203,19 @@ def test_bad_staged_settings_name_the_field():
         with_overrides(staged_config(), ["train.schedule=joint", "train.steps=0"])
     with pytest.raises(ValueError, match="needs 'staged'"):
         staged.train_staged(tiny_model_config(), "unused", progress=False)
+
+
+def test_the_encoder_rest_prior_is_scale_free_and_counts_resting_steps_only():
+    rng = np.random.default_rng(0)
+    d = 3
+    x = rng.normal(size=(5, 4, 2 * d)).astype(np.float32)
+    rest = (rng.uniform(size=(5, 4)) < 0.6).astype(np.float32)
+    w = rest[:, 1:] * rest[:, :-1]
+    xe = x[..., d:].astype(np.float64)
+    step = ((xe[:, 1:] - xe[:, :-1]) ** 2).mean(-1)
+    var = xe.reshape(-1, d).var(0).mean()
+    want = (w * step).sum() / w.sum() / var
+    got = float(losses.latent_rest_term(x, rest, d))
+    np.testing.assert_allclose(got, want, rtol=1e-4)
+    np.testing.assert_allclose(float(losses.latent_rest_term(10 * x, rest, d)), want, rtol=1e-4)
+    assert float(losses.latent_rest_term(x, np.zeros_like(rest), d)) == 0.0
