@@ -236,7 +236,7 @@ def _reconstruction_terms(params: PyTree, spec: ModelSpec, batch: Batch, x: Arra
         }
 
 
-AUTOENCODER_TERMS = ("mask_m", "mask_e", "flow_m", "flow_e", "contact", "rest")
+AUTOENCODER_TERMS = ("mask_m", "mask_e", "flow_m", "flow_e", "contact")
 
 
 def latent_rest_term(x: Array, rest: Array, latent_dim: int, eps: float = 1e-6) -> Array:
@@ -263,13 +263,15 @@ def latent_rest_term(x: Array, rest: Array, latent_dim: int, eps: float = 1e-6) 
 
 def autoencoder_terms(params: PyTree, spec: ModelSpec, batch: Batch, *,
                       rest_flow_px: float = 0.05, stats: bool = False) -> dict[str, Array]:
-    """Eq. 20 without L^d (staged training's first stage): AUTOENCODER_TERMS on a Batch.
+    """Eq. 20 without L^d (staged training's first stage): AUTOENCODER_TERMS on a Batch, and
+    "rest".
 
     Every window time is encoded and decoded (ModelConfig.recon_every is not applied: these
     windows are short); the contact classifier reads stop-gradient latents, whatever
     ModelConfig.contact_grad says, so the encoder is shaped by the images alone. "rest" is
     `latent_rest_term` (an object resting untouched keeps its latent; its weight is
-    LossWeights.rest) with `data.windows.batch_rest`'s labels at `rest_flow_px`.
+    LossWeights.rest, and the stage trains it only when that is > 0) with
+    `data.windows.batch_rest`'s labels at `rest_flow_px`.
 
     Args:
       params: {"autoencoder": ..., "dynamics": {"classifier": ...}} (a full model's params
@@ -279,7 +281,7 @@ def autoencoder_terms(params: PyTree, spec: ModelSpec, batch: Batch, *,
       stats: also return "latent_std" and "contact_acc" (see `loss_terms`).
 
     Returns:
-      {name: [] float32} for AUTOENCODER_TERMS (and the diagnostics).
+      {name: [] float32} for AUTOENCODER_TERMS and "rest" (and the diagnostics).
     """
     if batch.frames.shape[2:] != (spec.height, spec.width, spec.n_channels):
         raise ValueError(f"batch.frames has shape {batch.frames.shape}; expected "

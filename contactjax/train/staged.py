@@ -137,11 +137,14 @@ def autoencoder_task(config: Config) -> Task:
     def terms(params, batch):
         return losses.autoencoder_terms(params, spec, batch, rest_flow_px=flow_px, stats=True)
 
+    # the encoder's resting-object prior is a term only when it is weighted (a stage trained
+    # without it keeps the five terms of eq. 20 without L^d)
+    rest = ("rest",) if config.train.loss_weights.rest > 0 else ()
     return Task(init_params=init, loss_terms=terms,
                 sample=lambda pool, key: sample_batch(pool, key, data),
-                batch_size=data.batch_size, term_names=losses.AUTOENCODER_TERMS,
+                batch_size=data.batch_size, term_names=losses.AUTOENCODER_TERMS + rest,
                 eval_terms=_eval_over(terms, lambda p, tr, t0: gather_windows(p, tr, t0, data)),
-                aux_names=("latent_std", "contact_acc"))
+                aux_names=("latent_std", "contact_acc") + (() if rest else ("rest",)))
 
 
 def dynamics_task(config: Config, classifier: Any) -> Task:
