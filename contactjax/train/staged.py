@@ -10,8 +10,8 @@ the latent dynamics on cached latents, then a short joint fine-tune on the whole
 1. **autoencoder**: the encoder, the shared decoder and the contact classifier (on
    stop-gradient latents) on windows of H = 1, eq. 20 without L^d (`losses.autoencoder_terms`).
    Its parameters are {"autoencoder", "dynamics": {"classifier"}}: no vector field, so one
-   autoencoder serves both model kinds (its config records kind "residual" and nothing of the
-   later stages).
+   autoencoder serves both model kinds and every dynamics setting (its config records the
+   vector field's settings at their defaults and nothing of the later stages).
 2. **dynamics**: the stage-1 encoder's latent of every frame of both pools is cached once
    (`latents.encode_pool`); the vector field of the config's kind and the classifier (from
    stage 1) are fitted on windows of those latents (`losses.latent_terms`: L^d, L^c and the
@@ -43,7 +43,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from contactjax._files import atomic_write_text
-from contactjax.config import Config, StagedConfig
+from contactjax.config import Config, ModelConfig, StagedConfig
 from contactjax.data.windows import gather_windows, sample_batch, spread_windows
 from contactjax.model import dynamics, losses, model
 from contactjax.train import checkpoint as ckpt
@@ -86,12 +86,20 @@ def _stage_train(config: Config, steps: int, lr: float, **staged: Any) -> Any:
                                staged=StagedConfig(**staged))
 
 
+# ModelConfig fields of the vector field and of L^d alone: stage 1 records their defaults, so
+# that one autoencoder serves every dynamics variant of the same representation.
+_DYNAMICS_ONLY = ("kind", "mlp_width", "blackbox_width", "gate_grad", "rollout_target",
+                  "rollout_scale")
+
+
 def autoencoder_config(config: Config) -> Config:
-    """The Config of stage 1: windows of H = 1 and ae_batch_size, ae_steps at ae_lr; the model
-    kind fixed to "residual" (the stage trains no vector field)."""
+    """The Config of stage 1: windows of H = 1 and ae_batch_size, ae_steps at ae_lr; the
+    vector field's settings at their defaults (kind "residual": the stage trains none)."""
     s = config.train.staged
+    default = ModelConfig()
     return config.replace(
-        model=dataclasses.replace(config.model, kind="residual"),
+        model=dataclasses.replace(config.model, **{k: getattr(default, k)
+                                                   for k in _DYNAMICS_ONLY}),
         data=dataclasses.replace(config.data, H=1, batch_size=s.ae_batch_size),
         train=_stage_train(config, s.ae_steps, s.ae_lr, ae_steps=s.ae_steps,
                            ae_batch_size=s.ae_batch_size, ae_lr=s.ae_lr,

@@ -108,7 +108,8 @@ def test_the_rest_prior_is_the_object_drift_over_one_interval(setup):
 def test_stage_configs_depend_only_on_what_each_stage_reads():
     cfg = staged_config()
     other = with_overrides(cfg, ["train.staged.dyn_steps=9", "model.kind=blackbox",
-                                 "train.steps=7", "train.staged.dyn_lr=0.1"])
+                                 "train.steps=7", "train.staged.dyn_lr=0.1",
+                                 "model.rollout_target=stop", "model.mlp_width=8"])
     assert staged.autoencoder_config(cfg) == staged.autoencoder_config(other)
     assert staged.dynamics_config(cfg) != staged.dynamics_config(other)
     ae = staged.autoencoder_config(cfg)
