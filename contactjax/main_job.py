@@ -292,6 +292,23 @@ def _model_summary(records: list[dict[str, Any]], ev: RunEvaluation) -> dict[str
                               if len(train) > 1 else None)}
 
 
+def _train_staged(configs: list[Config], out: Path, pools: Any, progress: bool,
+                  stop: StopFlag, timings: dict[str, float]) -> list[Any]:
+    """Both kinds' staged training: one autoencoder stage (out/AE_DIR), then each kind's later
+    stages in a thread of its own (`staged.train_kinds`); their seconds into `timings`."""
+    t = time.perf_counter()
+    per_kind: list[dict[str, float]] = [{} for _ in configs]
+    results = staged.train_kinds(configs, [out / c.model.kind for c in configs], out / AE_DIR,
+                                 pools, progress=progress, stop=stop, timings=per_kind)
+    if "autoencoder" in per_kind[0]:
+        timings["train autoencoder (both kinds)"] = per_kind[0].pop("autoencoder")
+    for c, st in zip(configs, per_kind, strict=True):
+        timings.update({f"train {c.model.kind}: {k}": v for k, v in st.items()})
+    timings["train (all stages; the kinds' later stages side by side)"] = (
+        time.perf_counter() - t)
+    return results
+
+
 def _stopped(out: Path, kind: str, result: Any) -> dict[str, Any]:
     summary = {"status": result.status, "message": f"{kind}: {result.message}", "report": None}
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
@@ -330,21 +347,24 @@ def run(config: Config, out: str | Path, *, progress: bool = True,
     pools = trainer.make_pools(config) if own_pools else pools
     jax.block_until_ready(pools)
     timings["generate (simulate + render on device)"] = time.perf_counter() - t0
+    configs = [config.replace(model=dataclasses.replace(config.model, kind=k))
+               for k in MODEL_KINDS]
+    if config.train.schedule == "staged":
+        results = _train_staged(configs, out, pools, progress, stop, timings)
+    else:
+        results = []
+        for cfg in configs:
+            t = time.perf_counter()
+            results.append(trainer.train(cfg, out / cfg.model.kind, pools=pools,
+                                         progress=progress, stop=stop))
+            timings[f"train {cfg.model.kind}"] = time.perf_counter() - t
+            if results[-1].results[0].status != "finished":
+                break
     trained = {}
-    for kind in MODEL_KINDS:
-        cfg = config.replace(model=dataclasses.replace(config.model, kind=kind))
-        t = time.perf_counter()
-        if config.train.schedule == "staged":  # one autoencoder stage for both kinds
-            stage_s: dict[str, float] = {}
-            res = staged.train_staged(cfg, out / kind, pools=pools, ae_dir=out / AE_DIR,
-                                      progress=progress, stop=stop, timings=stage_s)
-            timings.update({f"train {kind}: {k}": v for k, v in stage_s.items()})
-        else:
-            res = trainer.train(cfg, out / kind, pools=pools, progress=progress, stop=stop)
-        timings[f"train {kind}"] = time.perf_counter() - t
+    for cfg, res in zip(configs, results, strict=False):
         if res.results[0].status != "finished":
-            return _stopped(out, kind, res.results[0])
-        trained[kind] = (cfg, res.params[0], res.results[0].step)
+            return _stopped(out, cfg.model.kind, res.results[0])
+        trained[cfg.model.kind] = (cfg, res.params[0], res.results[0].step)
     t = time.perf_counter()
     cache = DataCache()
     evals = {k: evaluate_model(p, c, pools[1], out / k, step, evaluation, cache)

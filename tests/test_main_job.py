@@ -25,6 +25,7 @@ from contactjax.eval.splits import HELD_OUT  # noqa: E402
 from contactjax.eval.windows import pool_windows  # noqa: E402
 from contactjax.model import api  # noqa: E402
 from contactjax.train import checkpoint as ckpt  # noqa: E402
+from contactjax.train import staged  # noqa: E402
 from contactjax.train.signals import StopFlag  # noqa: E402
 
 
@@ -291,10 +292,17 @@ def test_a_staged_job_trains_one_autoencoder_for_both_models(setup, tmp_path):
     for kind in main_job.MODEL_KINDS:
         assert not (tmp_path / kind / "stages" / "autoencoder").exists()  # the shared one
         assert ckpt.checkpoint_path(tmp_path / kind / "stages" / "dynamics").is_file()
-        assert {f"train {kind}: {s}" for s in ("autoencoder", "cache latents", "dynamics",
-                                               "joint")} <= set(summary["timings_s"])
+        assert {f"train {kind}: {s}" for s in ("cache latents", "dynamics", "joint")
+                } <= set(summary["timings_s"])
         # the joint stage started from the shared autoencoder: same tree, moved by 4 steps
         final = ckpt.load_checkpoint(tmp_path / kind)[0]["params"]["autoencoder"]
         assert jax.tree.structure(final) == jax.tree.structure(ae_params)
+    assert "train autoencoder (both kinds)" in summary["timings_s"]
     text = (tmp_path / "report.md").read_text()
     assert "train residual: dynamics" in text and "train blackbox: joint" in text
+    # the kinds' later stages ran side by side: each as it would have alone
+    alone = tmp_path / "alone"
+    staged_cfg = cfg.replace(model=dataclasses.replace(cfg.model, kind="blackbox"))
+    staged.train_staged(staged_cfg, alone, pools=pools, ae_dir=ae, progress=False)
+    for a, b in zip(params_of(alone), params_of(tmp_path / "blackbox"), strict=True):
+        np.testing.assert_array_equal(a, b)

@@ -125,12 +125,15 @@ class Placement:
 
 @dataclasses.dataclass(frozen=True)
 class Monitor:
-    """What watches a fit: a tqdm bar, a callback with each call's record (of the first run;
-    it may raise to abort), and a StopFlag (SIGINT/SIGTERM are routed to it)."""
+    """What watches a fit: a tqdm bar (labelled `desc`, on line `position` when several fits
+    run at once), a callback with each call's record (of the first run; it may raise to
+    abort), and a StopFlag (SIGINT/SIGTERM are routed to it)."""
 
     progress: bool = True
     callback: Callable[[dict[str, Any]], None] | None = None
     stop: StopFlag | None = None
+    desc: str | None = None
+    position: int | None = None
 
 
 @dataclasses.dataclass
@@ -366,8 +369,9 @@ def fit(task: Task, optimizer: Any, state: TrainState, data: FitData, outputs: O
                                        n_runs)
         for log in runs.logs:
             log.event(step, "compiled", compile_s=compile_s)
-        bar = tqdm(total=cadence.total_steps, initial=step, unit="step",
-                   disable=not monitor.progress, dynamic_ncols=True, leave=True)
+        bar = tqdm(total=cadence.total_steps, initial=step, unit="step", desc=monitor.desc,
+                   position=monitor.position, disable=not monitor.progress,
+                   dynamic_ncols=True, leave=True)
         loop = _Loop(compiled, programs, n_programs, train, eval_data, total, cadence, runs,
                      stop, bar, monitor.callback, next_xs)
         try:

@@ -34,7 +34,9 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
+import threading
 import time
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -55,7 +57,7 @@ from contactjax.train.latents import (
     sample_latent_windows,
 )
 from contactjax.train.metrics_log import MetricsLog
-from contactjax.train.signals import StopFlag
+from contactjax.train.signals import StopFlag, graceful_signals
 from contactjax.train.step import Task, to_host
 from contactjax.train.trainer import (
     DataSource,
@@ -271,6 +273,66 @@ def _pools(config: Config, source: DataSource) -> tuple[tuple[Any, Any], float |
     return pools, time.perf_counter() - t0
 
 
+def _check_staged(config: Config) -> None:
+    if config.train.schedule != "staged":
+        raise ValueError(f"config.train.schedule={config.train.schedule!r}; train_staged "
+                         f"needs 'staged' (use trainer.train for 'joint')")
+
+
+def autoencoder_stage(config: Config, ae_dir: str | Path, pools: tuple[Any, Any],
+                      monitor: Monitor, data_s: float | None = None) -> _Stage:
+    """Stage 1 of `config` into ae_dir (resumed, or reused as it is when finished)."""
+    train_pool, eval_pool = pools
+    ae_cfg = autoencoder_config(config)
+    _announce(monitor.progress, 1, f"autoencoder and contact classifier on frames -> {ae_dir}")
+    traj, t0 = eval_indices(eval_pool, ae_cfg)
+    return _run_stage(autoencoder_task(ae_cfg), ae_cfg, Path(ae_dir),
+                      FitData(train=train_pool, eval=(eval_pool, jnp.asarray(traj),
+                                                      jnp.asarray(t0))), monitor, data_s,
+                      best=True)
+
+
+def later_stages(config: Config, run_dir: str | Path, pools: tuple[Any, Any], ae: _Stage,
+                 monitor: Monitor, timings: dict[str, float]) -> TrainResult:
+    """Stages 2 and 3 of `config` into run_dir from the finished stage 1 `ae`."""
+    run_dir = Path(run_dir)
+    train_pool, eval_pool = pools
+    kind = config.model.kind
+    t = time.perf_counter()
+    lat_train, lat_eval = jax.block_until_ready(cache_latents(ae.params, config, pools))
+    timings["cache latents"] = time.perf_counter() - t
+    dyn_cfg, dyn_dir = dynamics_config(config), run_dir / STAGES_DIR / "dynamics"
+    ae_digest = file_digest(ae.source)
+    check_sources(dyn_dir, {"autoencoder": ae_digest})
+    _announce(monitor.progress, 2, f"{kind} latent dynamics on cached latents -> {dyn_dir}")
+    traj, t0 = latent_eval_indices(lat_eval, dyn_cfg)
+    dyn = _run_stage(dynamics_task(dyn_cfg, ae.params["dynamics"]["classifier"]), dyn_cfg,
+                     dyn_dir, FitData(train=lat_train, eval=(lat_eval, jnp.asarray(traj),
+                                                             jnp.asarray(t0))), monitor,
+                     best=True)
+    timings["dynamics"] = dyn.wall_s
+    if dyn.result.status != "finished":
+        return TrainResult([dyn.result], [dyn.params])
+
+    params = {"autoencoder": ae.params["autoencoder"], "dynamics": dyn.params["dynamics"]}
+    check_sources(run_dir, {"autoencoder": ae_digest, "dynamics": file_digest(dyn.source)})
+    t = time.perf_counter()
+    task = dataclasses.replace(model_task(config), init_params=lambda key: params)
+    traj, t0 = eval_indices(eval_pool, config)
+    data = FitData(train=train_pool, eval=(eval_pool, jnp.asarray(traj), jnp.asarray(t0)))
+    if config.train.steps == 0:
+        _announce(monitor.progress, 3, f"no joint fine-tune of {kind} (train.steps=0) -> "
+                                       f"{run_dir}")
+        result = _save_unrefined(task, config, run_dir, params, data)
+        timings["joint"] = time.perf_counter() - t
+        return TrainResult([result], [params])
+    _announce(monitor.progress, 3, f"joint fine-tune of {kind} on eq. 20 "
+                                   f"({config.train.steps} steps) -> {run_dir}")
+    joint = _run_stage(task, config, run_dir, data, monitor)
+    timings["joint"] = joint.wall_s
+    return TrainResult([joint.result], [joint.params])
+
+
 def train_staged(config: Config, run_dir: str | Path, *, pools: tuple[Any, Any] | None = None,
                  data_dir: str | Path | None = None, ae_dir: str | Path | None = None,
                  progress: bool = True, stop: StopFlag | None = None,
@@ -283,7 +345,7 @@ def train_staged(config: Config, run_dir: str | Path, *, pools: tuple[Any, Any] 
       run_dir: the model's directory (layout in the module docstring).
       pools, data_dir: the data (`trainer.DataSource`; default: simulate the pools).
       ae_dir: stage 1's run directory (default run_dir/stages/autoencoder); a finished one is
-        reused as it is (the main job trains one autoencoder for both kinds).
+        reused as it is.
       progress: progress bars and a line per stage; stop: a StopFlag (SIGINT/SIGTERM).
       timings: filled with each stage's seconds in this process ("autoencoder", "cache
         latents", "dynamics", "joint").
@@ -297,59 +359,76 @@ def train_staged(config: Config, run_dir: str | Path, *, pools: tuple[Any, Any] 
       ValueError: a config that is not staged, streamed data, a stage directory holding a run
         of another configuration or trained from other checkpoints.
     """
-    if config.train.schedule != "staged":
-        raise ValueError(f"config.train.schedule={config.train.schedule!r}; train_staged "
-                         f"needs 'staged' (use trainer.train for 'joint')")
+    _check_staged(config)
     run_dir = Path(run_dir)
-    stages = run_dir / STAGES_DIR
-    ae_dir = Path(ae_dir) if ae_dir is not None else stages / "autoencoder"
+    ae_dir = Path(ae_dir) if ae_dir is not None else run_dir / STAGES_DIR / "autoencoder"
     timings = {} if timings is None else timings
     monitor = Monitor(progress=progress, stop=stop if stop is not None else StopFlag())
-    (train_pool, eval_pool), data_s = _pools(config, DataSource(pools=pools, data_dir=data_dir))
-
-    ae_cfg = autoencoder_config(config)
-    _announce(progress, 1, f"autoencoder and contact classifier on frames -> {ae_dir}")
-    traj, t0 = eval_indices(eval_pool, ae_cfg)
-    ae = _run_stage(autoencoder_task(ae_cfg), ae_cfg, ae_dir,
-                    FitData(train=train_pool, eval=(eval_pool, jnp.asarray(traj),
-                                                    jnp.asarray(t0))), monitor, data_s, best=True)
+    pools, data_s = _pools(config, DataSource(pools=pools, data_dir=data_dir))
+    ae = autoencoder_stage(config, ae_dir, pools, monitor, data_s)
     timings["autoencoder"] = ae.wall_s
     if ae.result.status != "finished":
         return TrainResult([ae.result], [ae.params])
+    return later_stages(config, run_dir, pools, ae, monitor, timings)
 
-    t = time.perf_counter()
-    lat_train, lat_eval = jax.block_until_ready(cache_latents(ae.params, config,
-                                                              (train_pool, eval_pool)))
-    timings["cache latents"] = time.perf_counter() - t
-    dyn_cfg, dyn_dir = dynamics_config(config), stages / "dynamics"
-    ae_digest = file_digest(ae.source)
-    check_sources(dyn_dir, {"autoencoder": ae_digest})
-    _announce(progress, 2, f"{config.model.kind} latent dynamics on cached latents -> {dyn_dir}")
-    traj, t0 = latent_eval_indices(lat_eval, dyn_cfg)
-    dyn = _run_stage(dynamics_task(dyn_cfg, ae.params["dynamics"]["classifier"]), dyn_cfg,
-                     dyn_dir, FitData(train=lat_train, eval=(lat_eval, jnp.asarray(traj),
-                                                             jnp.asarray(t0))), monitor,
-                     best=True)
-    timings["dynamics"] = dyn.wall_s
-    if dyn.result.status != "finished":
-        return TrainResult([dyn.result], [dyn.params])
 
-    params = {"autoencoder": ae.params["autoencoder"], "dynamics": dyn.params["dynamics"]}
-    check_sources(run_dir, {"autoencoder": ae_digest,
-                            "dynamics": file_digest(dyn.source)})
-    t = time.perf_counter()
-    task = dataclasses.replace(model_task(config), init_params=lambda key: params)
-    traj, t0 = eval_indices(eval_pool, config)
-    data = FitData(train=train_pool, eval=(eval_pool, jnp.asarray(traj), jnp.asarray(t0)))
-    if config.train.steps == 0:
-        _announce(progress, 3, f"no joint fine-tune (train.steps=0) -> {run_dir}")
-        result = _save_unrefined(task, config, run_dir, params, data)
-        timings["joint"] = time.perf_counter() - t
-        return TrainResult([result], [params])
-    _announce(progress, 3, f"joint fine-tune on eq. 20 ({config.train.steps} steps) -> {run_dir}")
-    joint = _run_stage(task, config, run_dir, data, monitor)
-    timings["joint"] = joint.wall_s
-    return TrainResult([joint.result], [joint.params])
+def train_kinds(configs: Sequence[Config], run_dirs: Sequence[str | Path], ae_dir: str | Path,
+                pools: tuple[Any, Any], *, progress: bool = True, stop: StopFlag | None = None,
+                timings: Sequence[dict[str, float]] | None = None,
+                parallel: bool = True) -> list[TrainResult]:
+    """Staged training of several configs (the main job's two model kinds) on one stage 1: the
+    autoencoder of configs[0] (all must give the same `autoencoder_config`), then each
+    config's stages 2 and 3, in one thread each when `parallel`.
+
+    XLA:CPU runs two of these small programs side by side faster than one after the other
+    (benchmarks/RESULTS.md); the runs are independent, so each ends as it would alone. A stop
+    request (SIGINT/SIGTERM, routed to `stop` here) ends every run at its next checkpoint.
+
+    Returns:
+      one TrainResult per config, in order; a stop during stage 1 gives its result to each.
+
+    Raises:
+      ValueError: configs that are not staged or disagree on stage 1; TrainingDiverged or any
+        other error of a run (raised after every thread has ended).
+    """
+    for c in configs:
+        _check_staged(c)
+        if autoencoder_config(c) != autoencoder_config(configs[0]):
+            raise ValueError("configs: they differ in the autoencoder stage, which they share")
+    stop = stop if stop is not None else StopFlag()
+    timings = [{} for _ in configs] if timings is None else timings
+    first = Monitor(progress=progress, stop=stop)
+    ae = autoencoder_stage(configs[0], ae_dir, pools, first)
+    timings[0]["autoencoder"] = ae.wall_s
+    if ae.result.status != "finished":
+        return [TrainResult([ae.result], [ae.params]) for _ in configs]
+
+    def one(i: int) -> TrainResult:
+        mon = Monitor(progress=progress, stop=stop, desc=configs[i].model.kind,
+                      position=i if parallel else None)
+        return later_stages(configs[i], run_dirs[i], pools, ae, mon, timings[i])
+
+    if not parallel or len(configs) == 1:
+        return [one(i) for i in range(len(configs))]
+    out: list[Any] = [None] * len(configs)
+
+    def worker(i: int) -> None:
+        try:
+            out[i] = one(i)
+        except BaseException as e:  # noqa: BLE001 - re-raised in the calling thread
+            out[i] = e
+
+    threads = [threading.Thread(target=worker, args=(i,), name=f"staged-{configs[i].model.kind}")
+               for i in range(len(configs))]
+    with graceful_signals(stop):  # the workers' own loops cannot install handlers
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join()
+    for r in out:
+        if isinstance(r, BaseException):
+            raise r
+    return out
 
 
 def _save_unrefined(task: Task, config: Config, run_dir: Path, params: Any,
@@ -370,6 +449,6 @@ def _save_unrefined(task: Task, config: Config, run_dir: Path, params: Any,
     return RunResult(run_dir, "finished", 0, "the stages' parameters, no joint fine-tune", 0)
 
 
-__all__ = ["STAGES", "autoencoder_config", "autoencoder_task", "cache_latents",
-           "check_sources", "dynamics_config", "dynamics_task", "file_digest",
-           "latent_eval_indices", "train_staged"]
+__all__ = ["STAGES", "autoencoder_config", "autoencoder_stage", "autoencoder_task",
+           "cache_latents", "check_sources", "dynamics_config", "dynamics_task", "file_digest",
+           "latent_eval_indices", "later_stages", "train_kinds", "train_staged"]
