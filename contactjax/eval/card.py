@@ -103,8 +103,9 @@ def make_card(name: str, run: LoadedRun, job: dict[str, Any], results: dict[str,
         "name": name, "kind": run.kind, "command": job.get("command"),
         "commit": job.get("commit"), "date": job.get("date"), "device": job.get("device"),
         "jax": job.get("jax"), "seeds": {"train": cfg.train.seed, "data": cfg.data.seed},
-        "wall_s": {"job_total": timings.get("total"),
-                   **{k: v for k, v in timings.items() if k.startswith(f"train {run.kind}")}},
+        "wall_s": {k: v for k, v in timings.items()
+                   if not k.startswith("train ") or k.startswith(f"train {run.kind}")
+                   or "autoencoder" in k or "all stages" in k},
         "trained_on": {"trajectories": cfg.data.n_traj, "frames": cfg.data.n_frames,
                        "image": [cfg.render.height, cfg.render.width],
                        "schedule": cfg.train.schedule},
