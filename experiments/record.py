@@ -1,8 +1,9 @@
-"""experiments/RESULTS.json: issue 25's targets, measured, in one machine-readable file.
+"""experiments/RESULTS.json: issue 25's and issue 31's targets, measured, in one
+machine-readable file.
 
     python experiments/record.py SOURCE [SOURCE ...] --scale gpu|cpu [--command CMD]
         [--date YYYY-MM-DD] [--label NAME] [--model residual] [--baseline blackbox]
-        [--note TEXT] [--record experiments/RESULTS.json]
+        [--targets representation|cpu_preset] [--note TEXT] [--record experiments/RESULTS.json]
 
 A SOURCE is an evaluation's results.json (`contactjax evaluate`, `contactjax run`,
 experiments/*.py; `.json.gz` too), in today's schema (`aggregate.rows` with typed fields) or
@@ -51,8 +52,10 @@ SCALES = ("gpu", "cpu")
 
 @dataclass(frozen=True)
 class Target:
-    """One row of the issue's table. kind: "horizon" (per-horizon metric at t_s), "scalar",
-    "vs_baselines", "vs_blackbox" (at t_s) or "external" (measured elsewhere)."""
+    """One row of an issue's table. kind: "horizon" (per-horizon metric at t_s), "scalar",
+    "vs_baselines" (against `baselines` at the horizons from `from_s` on), "vs_blackbox" (the
+    ratio at t_s, goal = the largest ratio) or "external" (measured elsewhere). group: the
+    table it belongs to (GROUPS)."""
 
     id: str
     label: str
@@ -62,6 +65,9 @@ class Target:
     kind: str
     metric: str = ""
     t_s: float = 0.0
+    group: str = "representation"
+    baselines: tuple[str, ...] = VS_BASELINES
+    from_s: float = 0.0
 
 
 TARGETS = (
@@ -88,6 +94,32 @@ TARGETS = (
     Target("push_success", "closed-loop push success (control issue)", ">=", 0.9, "",
            "external"),
 )
+# The cpu preset's goals (issue 31): `contactjax run --preset cpu`'s models, 3 seeds, scale cpu.
+CPU_TARGETS = tuple(Target(*args, group="cpu_preset", **kw) for args, kw in (
+    (("cpu_object_iou_t0", "cpu preset: object mask IoU at t_0", ">=", 0.9, "", "horizon",
+      "iou_e", 0.0), {}),
+    (("cpu_object_iou_1s", "cpu preset: object mask IoU at 1 s", ">=", 0.75, "", "horizon",
+      "iou_e", 1.0), {}),
+    (("cpu_pusher_iou_t0", "cpu preset: pusher mask IoU at t_0", ">=", 0.8, "", "horizon",
+      "iou_m", 0.0), {}),
+    (("cpu_contact_f1_encoded", "cpu preset: contact F1, encoded latents", ">=", 0.9, "",
+      "scalar", "contact_f1_encoded"), {}),
+    (("cpu_probe_object_pos_t0", "cpu preset: linear probe, object position at t_0", "<=",
+      1.5, "cm", "horizon", "object_pos_cm", 0.0), {}),
+    (("cpu_probe_object_yaw_t0", "cpu preset: linear probe, object yaw at t_0", "<=", 15.0,
+      "deg", "horizon", "object_yaw_deg", 0.0), {}),
+    (("cpu_learned_vs_hold_dmdc", "cpu preset: learned / best of hold, DMDc, latent rollout "
+      "error, worst horizon (< 1: better at every horizon)", "<", 1.0, "", "vs_baselines",
+      "latent_err"), {"baselines": ("hold", "dmdc")}),
+    (("cpu_learned_vs_edmdc_0.2s", "cpu preset: learned / eDMDc, latent rollout error, worst "
+      "horizon from 0.2 s on", "<", 1.0, "", "vs_baselines", "latent_err"),
+     {"baselines": ("edmdc",), "from_s": 0.2}),
+    (("cpu_residual_vs_blackbox_1s", "cpu preset: residual / black-box rollout error "
+      "(scale-normalised) at 1 s, intervals apart", "<=", 0.8, "", "vs_blackbox",
+      "latent_err_rel", 1.0), {}),
+))
+GROUPS = {"representation": TARGETS, "cpu_preset": CPU_TARGETS}
+ALL_TARGETS = TARGETS + CPU_TARGETS
 
 
 # ---------------------------------------------------------------------------- sources
@@ -210,14 +242,17 @@ def _entry(e: dict[str, Any], i: int | None) -> tuple[float, float, float, int]:
     return pick(e["mean"]), pick(e["lo"]), pick(e["hi"]), int(e["n"])
 
 
-def _vs_baselines(src: Source, split: str, model: str) -> dict[str, Any] | None:
-    """Per seed: the worst (largest) learned / baseline latent error over horizons >= 1 and
-    baselines; the mean and 95% interval over seeds."""
+def _vs_baselines(src: Source, split: str, model: str, wanted: Sequence[str] = VS_BASELINES,
+                  from_s: float = 0.0) -> dict[str, Any] | None:
+    """Per seed: the worst (largest) learned / baseline latent error over the horizons after
+    t_0 from `from_s` on and the `wanted` baselines; the mean and 95% interval over seeds."""
     from contactjax.eval.stats import t_interval
 
     learned = Variant(model)
     worst, where = [], []
-    present = [b for b in VS_BASELINES
+    first = max(1, next((h for h, t in enumerate(src.horizons_s) if t >= from_s - H_TOL_S),
+                        len(src.horizons_s)))
+    present = [b for b in wanted
                if any((split, Variant(model, None, b)) in run for run in src.runs)]
     for run in src.runs:
         if (split, learned) not in run or not present:
@@ -225,7 +260,7 @@ def _vs_baselines(src: Source, split: str, model: str) -> dict[str, Any] | None:
         a = run[(split, learned)]["latent_err"]
         cand = [(_num(a[h]) / _num(run[(split, Variant(model, None, b))]["latent_err"][h]), b, h)
                 for b in present if (split, Variant(model, None, b)) in run
-                for h in range(1, len(a))]
+                for h in range(first, len(a))]
         cand = [c for c in cand if math.isfinite(c[0])]
         if cand:
             r, b, h = max(cand)
@@ -234,7 +269,7 @@ def _vs_baselines(src: Source, split: str, model: str) -> dict[str, Any] | None:
     if not worst:
         return None
     ci = t_interval(worst)
-    missing = [BASELINE_LABELS[b] for b in VS_BASELINES if b not in present]
+    missing = [BASELINE_LABELS[b] for b in wanted if b not in present]
     note = "worst per seed: " + "; ".join(f"{r:.3g} ({w})" for r, w in zip(worst, where,
                                                                             strict=True))
     if missing:
@@ -243,8 +278,8 @@ def _vs_baselines(src: Source, split: str, model: str) -> dict[str, Any] | None:
             "complete": not missing}
 
 
-def _vs_blackbox(src: Source, split: str, model: str, baseline: str, t: float
-                 ) -> dict[str, Any] | None:
+def _vs_blackbox(src: Source, split: str, model: str, baseline: str, t: float,
+                 goal: float = 0.7) -> dict[str, Any] | None:
     i = horizon_index(src.horizons_s, t)
     a, b = src.rows.get((split, Variant(model))), src.rows.get((split, Variant(baseline)))
     if i is None or a is None or b is None or "latent_err_rel" not in a["per_horizon"] \
@@ -255,14 +290,15 @@ def _vs_blackbox(src: Source, split: str, model: str, baseline: str, t: float
     ratio = ma / mb if mb > 0 else math.nan
     if not math.isfinite(ratio):
         met, why = None, "not measured"
-    elif ratio > 0.7:
-        met, why = False, "the ratio misses 0.7"
+    elif ratio > goal:
+        met, why = False, f"the ratio misses {goal:g}"
     elif min(na, nb) < MIN_SEEDS:
-        met, why = None, f"the ratio meets 0.7, but on {min(na, nb)} seed(s) (< {MIN_SEEDS})"
+        met, why = None, (f"the ratio meets {goal:g}, but on {min(na, nb)} seed(s) "
+                          f"(< {MIN_SEEDS})")
     elif ha < lb:
-        met, why = True, "the ratio meets 0.7 and the 95% intervals do not overlap"
+        met, why = True, f"the ratio meets {goal:g} and the 95% intervals do not overlap"
     else:
-        met, why = None, "the ratio meets 0.7, but the 95% intervals overlap"
+        met, why = None, f"the ratio meets {goal:g}, but the 95% intervals overlap"
     note = (f"{model} {ma:.4g} [{la:.4g}, {ha:.4g}] vs {baseline} {mb:.4g} [{lb:.4g}, "
             f"{hb:.4g}] ({na} and {nb} seeds)")
     return {"mean": ratio, "lo": math.nan, "hi": math.nan, "n": min(na, nb), "met": met,
@@ -285,9 +321,9 @@ def measure(target: Target, src: Source, model: str = "residual",
         m, lo, hi, n = _entry(row["scalars"][target.metric], None)
         res = {"mean": m, "lo": lo, "hi": hi, "n": n}
     elif target.kind == "vs_baselines" and split:
-        res = _vs_baselines(src, split, model)
+        res = _vs_baselines(src, split, model, target.baselines, target.from_s)
     elif target.kind == "vs_blackbox" and split:
-        res = _vs_blackbox(src, split, model, baseline, target.t_s)
+        res = _vs_blackbox(src, split, model, baseline, target.t_s, target.goal)
     if res is None or not math.isfinite(res["mean"]):
         return None
     if "met" not in res:
@@ -319,19 +355,20 @@ def refresh(target: Target, records: list[dict[str, Any]]) -> dict[str, Any]:
 
 
 def update(record: dict[str, Any], src: Source, label: str, info: dict[str, Any],
-           model: str = "residual", baseline: str = "blackbox") -> list[str]:
-    """Puts every target `src` measures into `record` (in place) under `label`; returns the
-    ids of the targets it measured."""
+           model: str = "residual", baseline: str = "blackbox",
+           group: str = "representation") -> list[str]:
+    """Puts every target of `group` that `src` measures into `record` (in place) under
+    `label`; returns the ids of the targets it measured. The other groups' entries stay."""
     by_id = {t["id"]: t for t in record.get("targets", [])}
     done = []
-    for target in TARGETS:
+    for target in GROUPS[group]:
         old = [r for r in by_id.get(target.id, {}).get("records", []) if r["source"] != label]
         m = measure(target, src, model, baseline)
         if m is not None:
             old.append({"source": label, **info, **m})
             done.append(target.id)
         by_id[target.id] = refresh(target, old)
-    record["targets"] = [by_id[t.id] for t in TARGETS]
+    record["targets"] = [by_id[t.id] for t in ALL_TARGETS if t.id in by_id]
     record["about"] = __doc__[__doc__.index("A SOURCE"):].strip()
     return done
 
@@ -358,6 +395,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--model", default="residual")
     p.add_argument("--baseline", default="blackbox")
     p.add_argument("--note", default="")
+    p.add_argument("--targets", choices=sorted(GROUPS), default="representation",
+                   help="which issue's goals: representation (issue 25) or cpu_preset "
+                        "(issue 31)")
     p.add_argument("--record", type=Path, default=RECORD)
     args = p.parse_args(argv)
     if args.label is not None and len(args.sources) > 1:
@@ -378,7 +418,7 @@ def main(argv: list[str] | None = None) -> int:
         label = args.label or f"{path.parent.name}/{path.name.split('.')[0]}"
         info = {"scale": args.scale, "command": command, "date": str(date)[:10],
                 "file": str(path), "comment": args.note}
-        done = update(record, src, label, info, args.model, args.baseline)
+        done = update(record, src, label, info, args.model, args.baseline, args.targets)
         print(f"{label}: {len(done)} target(s): {', '.join(done) or 'none'}")
     args.record.write_text(json.dumps(_json_safe(record), indent=1) + "\n")
     return 0

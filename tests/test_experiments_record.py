@@ -198,3 +198,26 @@ def test_errors(tmp_path, today, capsys):
         assert message in capsys.readouterr().err
     with pytest.raises(ValueError, match="neither an evaluation's results.json"):
         record.read_source(bad)
+
+
+def test_the_cpu_preset_targets_beside_the_representation_ones(today, tmp_path):
+    rec = tmp_path / "RESULTS.json"
+    assert record.main([str(today), "--scale", "gpu", "--record", str(rec)]) == 0
+    assert record.main([str(today), "--scale", "cpu", "--targets", "cpu_preset",
+                        "--record", str(rec)]) == 0
+    t = _targets(rec)
+    assert t["object_iou_t0"]["scale"] == "gpu"  # the other group's entries stay
+    assert t["cpu_object_iou_t0"]["met"] is True  # 0.97-0.98 >= 0.9
+    assert t["cpu_object_iou_1s"]["met"] is False  # 0.7 < 0.75
+    # hold and DMDc at every horizon: the worst is DMDc at 0.5 s, 1 / 1.25
+    hd = t["cpu_learned_vs_hold_dmdc"]
+    assert hd["measured"] == pytest.approx(0.8) and "DMDc at 0.5 s" in hd["records"][0]["note"]
+    # eDMDc from 0.2 s on (here every horizon after t_0): 1 / 2 at 2 s is the worst
+    ed = t["cpu_learned_vs_edmdc_0.2s"]
+    assert ed["measured"] == pytest.approx(0.5) and "eDMDc at 2 s" in ed["records"][0]["note"]
+    rb = t["cpu_residual_vs_blackbox_1s"]  # at 1 s: 0.25 vs 0.35 in every seed, goal 0.8
+    assert rb["measured"] == pytest.approx(0.25 / 0.35) and rb["met"] is True
+    assert rb["why"] == "the ratio meets 0.8 and the 95% intervals do not overlap"
+    assert record.main([str(today), "--scale", "cpu", "--targets", "cpu_preset",
+                        "--record", str(rec)]) == 0  # again: replaced, not duplicated
+    assert len(_targets(rec)["cpu_object_iou_t0"]["records"]) == 1
