@@ -1335,15 +1335,10 @@ def resolve(preset_name: str = "quick", path: str | Path | None = None,
 
 
 __all__ = [
-    "CameraConfig", "Config", "ControlConfig", "CostConfig", "DataConfig", "LossWeights",
-    "ModelConfig", "ODEConfig", "ObjectConfig", "PLANNERS", "PRESETS", "PlannerConfig",
-    "RenderConfig", "SCHEDULES", "SimConfig", "StagedConfig", "TASKS", "TaskConfig",
-    "TrainConfig", "from_dict", "preset", "to_dict", "with_overrides",
-
-    "BASELINE_KINDS", "CameraConfig", "Config", "ControlConfig", "DataConfig",
+    "BASELINE_KINDS", "CameraConfig", "Config", "ControlConfig", "CostConfig", "DataConfig",
     "DecompositionConfig", "DepthNoiseConfig", "EvalConfig", "LossWeights", "ModelConfig",
-    "ODEConfig", "OODConfig", "ObjectConfig", "PRESETS", "PartConfig", "PerceptionConfig",
-    "RenderConfig", "SCHEDULES", "SHAPES", "SimConfig", "StagedConfig", "TrainConfig",
-    "depth_noise_preset", "from_dict",
+    "ODEConfig", "OODConfig", "ObjectConfig", "PLANNERS", "PRESETS", "PartConfig",
+    "PerceptionConfig", "PlannerConfig", "RenderConfig", "SCHEDULES", "SHAPES", "SimConfig",
+    "StagedConfig", "TASKS", "TaskConfig", "TrainConfig", "depth_noise_preset", "from_dict",
     "perception_preset", "preset", "resolve", "to_dict", "with_overrides",
 ]
