@@ -18,6 +18,7 @@ from contactjax.data.windows import (
     Batch,
     Pool,
     all_windows,
+    frame_stacks,
     gather_windows,
     pool_counts,
     sample_batch,
@@ -26,6 +27,6 @@ from contactjax.data.windows import (
 )
 
 __all__ = ["Batch", "CorruptShardError", "DiskDataset", "ManifestMismatchError", "Pool",
-           "all_windows", "check_pool", "gather_windows", "generate_dataset", "make_pool",
-           "make_pools", "open_dataset", "pool_counts", "pool_from_record", "sample_batch",
+           "all_windows", "check_pool", "frame_stacks", "gather_windows", "generate_dataset",
+           "make_pool", "make_pools", "open_dataset", "pool_counts", "pool_from_record", "sample_batch",
            "sample_indices", "split_keys", "start_range"]
