@@ -42,7 +42,7 @@ import jax
 import numpy as np
 
 from contactjax._figures import pyplot, save_png
-from contactjax.config import Config, EvalConfig
+from contactjax.config import Config, EvalConfig, to_dict
 from contactjax.data import device as data_device
 from contactjax.data.windows import start_range
 from contactjax.eval import report
@@ -163,8 +163,7 @@ def training_sections(summary: dict[str, Any]) -> list[str]:
     data = (f"Data: {cfg['data']['n_traj']} training and {cfg['data']['eval_traj']} held-out "
             f"trajectories of {cfg['data']['n_frames']} frames, "
             f"{cfg['render']['height']}x{cfg['render']['width']} RGB-D, K={cfg['data']['K']}, "
-            f"H={cfg['data']['H']}, stride {cfg['data']['stride']}; "
-            f"{cfg['train']['steps']} steps of batch {cfg['data']['batch_size']} per model.")
+            f"H={cfg['data']['H']}, stride {cfg['data']['stride']}; {_schedule_text(cfg)}.")
     wall = ["## Wall time", "", "This process:", "", "| stage | seconds |", "|---|---|"]
     wall += [f"| {k} | {v:.1f} |" for k, v in summary["timings_s"].items()]
     # A resumed job's timings above cover its last process only; the trainer's own clock
@@ -184,9 +183,38 @@ def training_sections(summary: dict[str, Any]) -> list[str]:
             losses.append(f"| {kind} | {split} | " + " | ".join(
                 _fmt(rec.get(k)) for k in (*TERM_NAMES, "loss")) + " |")
     losses += ["", "![training and held-out loss vs step](loss_curves.png)", "",
-               "The evaluation below is the main job's brief one (one seed, one data set, no "
-               "confidence intervals); `contactjax evaluate` gives the full one."]
+               f"The evaluation below is the main job's {summary.get('evaluation', 'brief')} "
+               "one (one seed, one data set, no confidence intervals); `contactjax evaluate` "
+               "of several seeds' runs gives intervals."]
     return [data, "\n".join(wall), "\n".join(losses)]
+
+
+def _schedule_text(cfg: dict[str, Any]) -> str:
+    """How each model was trained, from a summary's config dict."""
+    t, batch = cfg["train"], cfg["data"]["batch_size"]
+    if t.get("schedule", "joint") != "staged":
+        return f"{t['steps']} steps of batch {batch} per model"
+    st = t["staged"]
+    return (f"staged: the autoencoder {st['ae_steps']} steps of batch {st['ae_batch_size']} "
+            f"(once, for both models), then per model the latent dynamics {st['dyn_steps']} "
+            f"steps of batch {st['dyn_batch_size']} and a joint fine-tune of {t['steps']} steps "
+            f"of batch {batch}")
+
+
+def _hold_text(evals: dict[str, RunEvaluation], res: dict[str, Any]) -> str:
+    """The residual model against holding its latent still, from this run's evaluation when it
+    has the hold baseline, else the recorded result at the quick preset's size."""
+    ev = evals["residual"]
+    split = next(r.split for r in ev.rows)
+    hold = ev.row(split, Variant("residual", gate=None, baseline="hold"))
+    if hold is None:
+        return ("and at the quick preset's size the learned dynamics predicted no better than "
+                "holding the latent still (experiments/RESULTS.md, the CPU representation "
+                "ablation).")
+    h = hold.per_horizon["latent_err_rel"][-1]
+    r = res["relative_rollout_error"][-1]
+    return (f"holding the residual model's latent still reaches {h:.3f} at the same horizon "
+            f"against its {r:.3f}.")
 
 
 def scale_note(config: Config, evals: dict[str, RunEvaluation]) -> str | None:
@@ -198,23 +226,21 @@ def scale_note(config: Config, evals: dict[str, RunEvaluation]) -> str | None:
     res, bb = (curves(evals[k]) for k in MODEL_KINDS)
     ratio = bb["relative_rollout_error"][-1] / res["relative_rollout_error"][-1]
     iou_m, iou_e = res["iou_m"][0], res["iou_e"][0]
+    training = _schedule_text(to_dict(config))
     return "\n".join([
         "## What this run can and cannot show", "",
-        f"Each model trained {t.steps} steps on {d.n_traj} trajectories of "
-        f"{config.render.height}x{config.render.width} frames. That checks the whole pipeline "
-        "(simulation, rendering, both models, the latent ODE and its adjoint, the evaluation) "
-        "and shows the autoencoder beginning to draw the scene: the residual model's decoded "
-        f"masks at t_0 overlap the truth at IoU {iou_m:.2f} (pusher) and {iou_e:.2f} (object).",
+        f"Each model trained on {d.n_traj} trajectories of "
+        f"{config.render.height}x{config.render.width} frames ({training}). The residual "
+        f"model's decoded masks at t_0 overlap the truth at IoU {iou_m:.2f} (pusher) and "
+        f"{iou_e:.2f} (object).",
         "",
         "It cannot show the proposal's comparison: the black box's relative rollout error at "
         f"{res['horizon_s'][-1]:.2f} s is {ratio:.3f}x the residual model's, from one seed and "
-        "one data set, with no interval; and at this size the learned dynamics predict no "
-        "better than holding the latent still (experiments/RESULTS.md, the CPU representation "
-        "ablation). The paper preset (`contactjax run --preset paper`) is the scale of the "
-        "results there; what its recorded run took and measured is in benchmarks/RESULTS.md "
-        "(\"The main job on the paper preset\", 2026-12-13). The models shipped with the "
-        "package, when there are any, are evaluated on this run's held-out trajectories in "
-        "`shipped/report.md`."])
+        "one data set, with no interval; " + _hold_text(evals, res) + " The paper preset "
+        "(`contactjax run --preset paper`) is the scale of the proposal's claims; what its "
+        "recorded run took and measured is in benchmarks/RESULTS.md (\"The main job on the "
+        "paper preset\", 2026-12-13). The models shipped with the package, when there are "
+        "any, are evaluated on this run's held-out trajectories in `shipped/report.md`."])
 
 
 def evaluate_shipped(config: Config, out: Path, *, names: tuple[str, ...] | None = None,
@@ -340,6 +366,7 @@ def run(config: Config, out: str | Path, *, progress: bool = True,
     """
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
+    commit = source_commit()  # the code that trains: commits made while it runs are not it
     stop = stop if stop is not None else StopFlag()
     timings: dict[str, float] = {}
     t0 = time.perf_counter()
@@ -377,7 +404,8 @@ def run(config: Config, out: str | Path, *, progress: bool = True,
                "report": str(out / "report.md"), "device": jax.devices()[0].device_kind,
                "jax": jax.__version__, "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
                "command": " ".join(["contactjax", *sys.argv[1:]]) if _from_cli() else None,
-               "commit": source_commit(), "host_cpus": os.cpu_count(),
+               "commit": commit, "host_cpus": os.cpu_count(),
+               "evaluation": "brief" if evaluation is None else "full",
                "config": json.loads(config.to_json()), "timings_s": timings,
                "models": {k: _model_summary(records[k], evals[k]) for k in MODEL_KINDS}}
     # the shipped models see the same held-out trajectories only when the job simulated its own

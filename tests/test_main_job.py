@@ -119,6 +119,7 @@ def test_the_scale_note_states_only_what_the_run_computed_or_cites(uninterrupted
     cfg, models = on_disk["config"], on_disk["models"]
     res, bb = models["residual"]["evaluation"], models["blackbox"]["evaluation"]
     computed = {str(cfg["train"]["steps"]), str(cfg["data"]["n_traj"]),
+                str(cfg["data"]["batch_size"]),
                 str(cfg["render"]["height"]), str(cfg["render"]["width"]),
                 f"{res['iou_m'][0]:.2f}", f"{res['iou_e'][0]:.2f}", f"{res['horizon_s'][-1]:.2f}",
                 f"{bb['relative_rollout_error'][-1] / res['relative_rollout_error'][-1]:.3f}"}
@@ -306,3 +307,36 @@ def test_a_staged_job_trains_one_autoencoder_for_both_models(setup, tmp_path):
     staged.train_staged(staged_cfg, alone, pools=pools, ae_dir=ae, progress=False)
     for a, b in zip(params_of(alone), params_of(tmp_path / "blackbox"), strict=True):
         np.testing.assert_array_equal(a, b)
+
+
+def _evaluation(kind, rel_err, hold_err=None):
+    from contactjax.eval.results import Row, RunEvaluation, Variant
+
+    ph = {"latent_err": [0.0, 2 * rel_err], "latent_err_rel": [0.0, rel_err],
+          "iou_m": [0.61, 0.5], "iou_e": [0.83, 0.6]}
+    rows = [Row("in_distribution", Variant(kind), ph,
+                {"latent_scale": 2.0, "n_windows": 8, "ode_failed_batches": 0})]
+    if hold_err is not None:
+        rows.append(Row("in_distribution", Variant(kind, gate=None, baseline="hold"),
+                        {"latent_err_rel": [0.0, hold_err]}))
+    return RunEvaluation(run=kind, kind=kind, seed=0, step=1, checkpoint="latest", path="p",
+                         horizons_s=[0.0, 1.0], rows=rows, video=None)
+
+
+def test_a_staged_runs_note_names_its_stages_and_its_own_hold_baseline():
+    """The cpu preset's note (issue 31): its stages' steps and batches, and the hold baseline
+    it measured, instead of the quick preset's recorded result."""
+    cfg = cj.preset("cpu")
+    st = cfg.train.staged
+    evals = {"residual": _evaluation("residual", 0.125, hold_err=1.25),
+             "blackbox": _evaluation("blackbox", 0.25)}
+    note = main_job.scale_note(cfg, evals)
+    assert (f"the autoencoder {st.ae_steps} steps of batch {st.ae_batch_size} (once, for both "
+            f"models), then per model the latent dynamics {st.dyn_steps} steps of batch "
+            f"{st.dyn_batch_size} and a joint fine-tune of {cfg.train.steps} steps") in note
+    assert "is 2.000x the residual model's" in note
+    assert "reaches 1.250 at the same horizon against its 0.125" in note
+    assert "quick preset's size" not in note
+    # without the baseline in the evaluation, the recorded result is cited instead
+    evals["residual"] = _evaluation("residual", 0.125)
+    assert "at the quick preset's size" in main_job.scale_note(cfg, evals)
