@@ -29,7 +29,8 @@ compiled HLO is written beside the trace).
         [--sweep-runs R] [--sweep-batching loop|vmap|both] [--models residual,blackbox]
         [--fuse auto|yes|no] [--recon-every E] [--profile DIR]
 
-small = the quick preset (CPU); full = the paper preset (one GPU).
+small = the cpu preset (CPU), with `--before` rows and the staged schedule's stage rows; full = the
+paper preset (one GPU).
 
 Each row also shows the previous measurement of the same model, shapes and device: prev_step_ms
 and speedup (prev_step_ms / step_ms) from the newest benchmarks/results/*/train*.json whose
