@@ -160,6 +160,16 @@ def test_no_module_imports_a_later_stage(path, module):
                                           f"stage than {me}")
 
 
+def test_config_imports_no_stage_nor_shared_package():
+    """contactjax/config/ describes every stage, so it imports none of them (nor nn/, ode/):
+    its modules import only each other."""
+    mine = {m: t for m, t in TREES.items() if _unit(m) == "config"}
+    assert len(mine) > 5, sorted(mine)
+    bad = [(m, line, imported) for m, t in mine.items() for line, imported in _imports(t)
+           if _unit(imported) != "config"]
+    assert not bad, f"config modules import other packages: {bad}"
+
+
 @pytest.mark.parametrize("module", sorted(TREES))
 def test_no_module_uses_another_packages_private_names(module):
     bad = private_uses(TREES[module], module, MODULES)
