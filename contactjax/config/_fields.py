@@ -53,7 +53,7 @@ def _field(default: Any, check: Check) -> Any:
     return dataclasses.field(default=default, metadata={"check": check})
 
 
-def _interval(ge, gt, le, lt) -> dict[str, Any]:
+def _bounds(ge, gt, le, lt) -> dict[str, Any]:
     if (ge is not None and gt is not None) or (le is not None and lt is not None):
         raise TypeError("give at most one lower (ge, gt) and one upper (le, lt) bound")
     return {"lo": -math.inf if ge is None and gt is None else gt if gt is not None else ge,
@@ -62,10 +62,10 @@ def _interval(ge, gt, le, lt) -> dict[str, Any]:
             "hi_open": lt is not None}
 
 
-def real(default: Any = dataclasses.MISSING, *, ge: Bound | None = None,
-         gt: Bound | None = None, le: Bound | None = None, lt: Bound | None = None) -> Any:
+def real(default: Any, *, ge: Bound | None = None, gt: Bound | None = None,
+         le: Bound | None = None, lt: Bound | None = None) -> Any:
     """A finite number (int or float, not bool) in the interval; a tuple: each of its numbers."""
-    return _field(default, Check("real", **_interval(ge, gt, le, lt)))
+    return _field(default, Check("real", **_bounds(ge, gt, le, lt)))
 
 
 def integer(default: Any, *, ge: Bound = -math.inf, le: Bound = math.inf) -> Any:
@@ -86,12 +86,12 @@ def flag(default: bool) -> Any:
 def pair(default: Any, *, ge: Bound | None = None, gt: Bound | None = None,
          le: Bound | None = None, optional: bool = False) -> Any:
     """A (low, high) tuple with low <= high, both in the interval."""
-    return _field(default, Check("pair", optional=optional, **_interval(ge, gt, le, None)))
+    return _field(default, Check("pair", optional=optional, **_bounds(ge, gt, le, None)))
 
 
 def vector(default: Any, n: int, *, ge: Bound | None = None, le: Bound | None = None) -> Any:
     """A tuple of n finite numbers, each in [ge, le]."""
-    return _field(default, Check("vector", n=n, **_interval(ge, None, le, None)))
+    return _field(default, Check("vector", n=n, **_bounds(ge, None, le, None)))
 
 
 def instance(default: Any, cls: type, *, optional: bool = False) -> Any:
@@ -121,12 +121,12 @@ def _check(cfg: Any, o: str, name: str, value: Any, c: Check) -> None:
     if c.optional and value is None:
         return
     if c.kind == "real":
-        check_range(o, name, value, *c.bounds(cfg), lo_open=c.lo_open, hi_open=c.hi_open)
+        _check_range(o, name, value, *c.bounds(cfg), lo_open=c.lo_open, hi_open=c.hi_open)
     elif c.kind == "int":
         lo, hi = c.bounds(cfg)
         if not isinstance(value, int) or isinstance(value, bool):
             fail(o, name, value, f"an integer in [{lo}, {hi}]")
-        check_range(o, name, value, lo, hi)
+        _check_range(o, name, value, lo, hi)
     elif c.kind == "choice":
         options = c.options if c.options is not None else _literal(type(cfg), name)
         if value not in options:
@@ -137,13 +137,13 @@ def _check(cfg: Any, o: str, name: str, value: Any, c: Check) -> None:
     elif c.kind == "pair":
         if not (isinstance(value, tuple) and len(value) == 2):
             fail(o, name, value, "a (low, high) pair")
-        check_range(o, name, value, *c.bounds(cfg), lo_open=c.lo_open)
+        _check_range(o, name, value, *c.bounds(cfg), lo_open=c.lo_open)
         if value[0] > value[1]:
             fail(o, name, value, "low <= high")
     elif c.kind == "vector":
         if not (isinstance(value, tuple) and len(value) == c.n):
             fail(o, name, value, f"a tuple of {c.n} numbers")
-        check_range(o, name, value, *c.bounds(cfg))
+        _check_range(o, name, value, *c.bounds(cfg))
     elif c.kind == "instance":
         if not isinstance(value, c.cls):
             an = "an" if c.cls.__name__[0] in "AEIOU" else "a"
@@ -156,21 +156,21 @@ def _check(cfg: Any, o: str, name: str, value: Any, c: Check) -> None:
         raise TypeError(f"{o}.{name}: unknown check kind {c.kind!r}")
 
 
-def check_range(owner: str, name: str, value: Any, lo: float = -math.inf, hi: float = math.inf,
+def _check_range(owner: str, name: str, value: Any, lo: float = -math.inf, hi: float = math.inf,
                 *, lo_open: bool = False, hi_open: bool = False) -> None:
     """Checks lo <= value <= hi (strict where open); value may be a number or a sequence."""
     values = value if isinstance(value, tuple | list) else (value,)
     for v in values:
         if not isinstance(v, int | float) or isinstance(v, bool) or not math.isfinite(v):
-            fail(owner, name, value, f"a finite number in {interval(lo, hi, lo_open, hi_open)}")
+            fail(owner, name, value, f"a finite number in {_interval(lo, hi, lo_open, hi_open)}")
         below = v <= lo if lo_open else v < lo
         above = v >= hi if hi_open else v > hi
         if below or above:
-            fail(owner, name, value, f"a value in {interval(lo, hi, lo_open, hi_open)}")
+            fail(owner, name, value, f"a value in {_interval(lo, hi, lo_open, hi_open)}")
 
 
-def interval(lo: float, hi: float, lo_open: bool = False, hi_open: bool = False) -> str:
-    """"[lo, hi]", with "(" / ")" on an open side."""
+def _interval(lo: float, hi: float, lo_open: bool = False, hi_open: bool = False) -> str:
+    """The interval as text: [lo, hi], with ( or ) on an open side."""
     return f"{'(' if lo_open else '['}{lo}, {hi}{')' if hi_open else ']'}"
 
 

@@ -250,7 +250,8 @@ class SimConfig:
     objects: tuple[ObjectConfig, ...] = (ObjectConfig(),)
     camera: CameraConfig = CameraConfig()
     control: ControlConfig = ControlConfig()
-    actuator_force: float = real(8.0, gt=0.0, le=200.0)  # N per unit control on the slides
+    # N per unit control on the slide joints
+    actuator_force: float = real(8.0, gt=0.0, le=200.0)
     yaw_torque: float = real(0.3, gt=0.0, le=20.0)  # N m per unit control
     finger_torque: float = real(0.15, gt=0.0, le=5.0)  # N m per unit control
     finger_damping: float = real(0.002, ge=0.0, le=1.0)  # N m s / rad, passive
