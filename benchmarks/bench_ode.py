@@ -110,7 +110,7 @@ def _reference(y0, params) -> dict[str, np.ndarray]:
     import jax
     import jax.numpy as jnp
 
-    from contactjax.ode import odeint
+    from contactjax.ode import StepController, odeint
 
     with jax.enable_x64():
         y64 = jnp.asarray(y0, jnp.float64)
@@ -118,7 +118,8 @@ def _reference(y0, params) -> dict[str, np.ndarray]:
         ts = jnp.linspace(0.0, 1.0, T_SAVE)
 
         def loss(p):
-            ys = odeint(_mlp_jax, y64, ts, p, rtol=1e-10, atol=1e-12, max_steps=4096)
+            ys = odeint(_mlp_jax, y64, ts, p,
+                        controller=StepController(rtol=1e-10, atol=1e-12, max_steps=4096))
             return _loss(ys), ys
 
         (_, ys), g = jax.jit(jax.value_and_grad(loss, has_aux=True))(p64)
@@ -129,7 +130,7 @@ def _ours(y0, params, ref, repeats, all_vmap: bool) -> list[dict[str, Any]]:
     import jax
     import jax.numpy as jnp
 
-    from contactjax.ode import solve
+    from contactjax.ode import Adjoint, StepController, solve
 
     ts = jnp.linspace(0.0, 1.0, T_SAVE)
     rows = []
@@ -138,8 +139,9 @@ def _ours(y0, params, ref, repeats, all_vmap: bool) -> list[dict[str, Any]]:
     for mode, batching, back in variants:
         if batching == "vmap" and mode != "checkpoint" and not all_vmap:
             continue  # per-sample backsolve / direct are slow by construction (README)
-        kw = dict(rtol=RTOL, atol=ATOL, adjoint=mode, max_steps=MAX_STEPS,
-                  precision="highest", **({"backsolve_method": back} if back else {}))
+        kw = dict(controller=StepController(rtol=RTOL, atol=ATOL, max_steps=MAX_STEPS),
+                  adjoint=Adjoint(mode, backsolve_method=back or "dopri5"),
+                  precision="highest")
 
         if batching == "shared":
             def sol_fn(y0, p, kw=kw):

@@ -12,9 +12,12 @@ from contactjax.ode.integrate import (
     STEP_SIZE_UNDERFLOW,
     SUCCESS,
     TOLERANCE_EXCEEDED,
+    Adjoint,
+    Method,
     ODESolveError,
     Solution,
     Stats,
+    StepController,
     config_kwargs,
     odeint,
     odeint_controls,
@@ -24,6 +27,7 @@ from contactjax.ode.integrate import (
 
 __all__ = [
     "INVALID_TS", "MAX_STEPS_REACHED", "NONFINITE", "STATUS_MESSAGES", "STEP_SIZE_UNDERFLOW",
-    "SUCCESS", "TOLERANCE_EXCEEDED", "ODESolveError", "PIController", "Solution", "Stats",
-    "config_kwargs", "odeint", "odeint_controls", "solve", "solve_controls",
+    "SUCCESS", "TOLERANCE_EXCEEDED", "Adjoint", "Method", "ODESolveError", "PIController",
+    "Solution", "Stats", "StepController", "config_kwargs", "odeint", "odeint_controls", "solve",
+    "solve_controls",
 ]

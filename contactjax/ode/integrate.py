@@ -1,6 +1,11 @@
 """Public ODE solves: `odeint` / `solve`, their controls variants, result codes.
 
-Methods:
+The options come in three frozen objects (contactjax.ode.options), as in diffrax's
+`diffeqsolve(..., solver, stepsize_controller, adjoint)`: `method=Method(...)`,
+`controller=StepController(...)`, `adjoint=Adjoint(...)`; `config_kwargs(cfg.ode)` builds them
+from an ODEConfig.
+
+Methods (`Method.name`):
 - "dopri5": adaptive Dormand–Prince 5(4) (Dormand & Prince 1980) with FSAL, the embedded error
   estimate, the mixed rtol/atol RMS norm, a PI step-size controller (Gustafsson 1991; HNW), Hairer's
   initial step (HNW I, §II.4) and Dormand–Prince dense output to the save times (HNW I, §II.6).
@@ -11,12 +16,13 @@ Methods:
 - "rk4": classic fixed-step Runge–Kutta (Kutta 1901) with `rk4_substeps` equal steps per save
   interval: cheap and fully predictable (MPC); no error control.
 
-Stepping (the embedded pairs only): "adaptive" (default) as above; "fixed" takes
-`steps_per_interval` equal steps of the pair per save interval in one `lax.scan` (no while loop,
-no controller; contactjax.ode.fixed) and keeps the embedded error estimate as a check:
-`Stats.max_error` is the largest step's scaled error norm and the status is TOLERANCE_EXCEEDED
-when it exceeds 1. With `fallback=True` such a solve is redone adaptively (`lax.cond`: the
-adaptive branch runs only when taken, except under vmap, where a batched predicate runs both).
+Stepping (`StepController.stepping`, the embedded pairs only): "adaptive" (default) as above;
+"fixed" takes `steps_per_interval` equal steps of the pair per save interval in one `lax.scan`
+(no while loop, no controller; contactjax.ode.fixed) and keeps the embedded error estimate as a
+check: `Stats.max_error` is the largest step's scaled error norm and the status is
+TOLERANCE_EXCEEDED when it exceeds 1. With `fallback=True` such a solve is redone adaptively
+(`lax.cond`: the adaptive branch runs only when taken, except under vmap, where a batched
+predicate runs both).
 
 Failure is data: `solve` returns a Solution (ys, status, stats, t_final) readable inside jit;
 `odeint` returns ys and raises ODESolveError when called outside jit on a failed solve. Inside jit
@@ -33,7 +39,7 @@ ambient setting alone.
 from __future__ import annotations
 
 from collections.abc import Callable
-from typing import Any, NamedTuple
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -57,20 +63,20 @@ from contactjax.ode.adjoint import solve_backsolve, solve_checkpoint, solve_dire
 from contactjax.ode.controller import PIController
 from contactjax.ode.dopri5 import DOPRI5
 from contactjax.ode.fixed import FixedOptions, solve_fixed
+from contactjax.ode.options import Adjoint, Method, StepController, config_kwargs
 from contactjax.ode.runge_kutta import BOSH3, RK4, combine, rk_stages
 
 __all__ = [
     "INVALID_TS", "MAX_STEPS_REACHED", "NONFINITE", "STATUS_MESSAGES", "STEP_SIZE_UNDERFLOW",
-    "SUCCESS", "TOLERANCE_EXCEEDED", "ODESolveError", "PIController", "Solution", "Stats",
-    "odeint", "odeint_controls", "solve", "solve_controls", "config_kwargs",
+    "SUCCESS", "TOLERANCE_EXCEEDED", "Adjoint", "Method", "ODESolveError", "PIController",
+    "Solution", "Stats", "StepController", "config_kwargs", "odeint", "odeint_controls",
+    "solve", "solve_controls",
 ]
 
-METHODS = ("dopri5", "bosh3", "rk4")
-ADJOINTS = ("checkpoint", "backsolve", "direct")
-STEPPINGS = ("adaptive", "fixed")
 PAIRS = {"dopri5": DOPRI5, "bosh3": BOSH3}  # the adaptive methods' embedded pairs
-BACKSOLVE_METHODS = tuple(PAIRS)
-DEFAULT_CONTROLLER = PIController()
+DOPRI5_METHOD = Method()
+DEFAULT_CONTROLLER = StepController()
+CHECKPOINT = Adjoint()
 PRECISIONS = (None, "default", "high", "highest", "bfloat16", "tensorfloat32", "float32")
 
 
@@ -78,50 +84,54 @@ class ODESolveError(RuntimeError):
     """A solve failed (raised by the non-jitted wrappers; inside jit read Solution.status)."""
 
 
-def config_kwargs(cfg: Any) -> dict[str, Any]:
-    """Keyword arguments of odeint/solve from a contactjax.config.ODEConfig."""
-    return dict(method=cfg.method, adjoint=cfg.adjoint, rtol=cfg.rtol, atol=cfg.atol,
-                max_steps=cfg.max_steps, rk4_substeps=cfg.rk4_substeps,
-                backsolve_method=cfg.backsolve_method, stepping=cfg.stepping,
-                steps_per_interval=cfg.steps_per_interval, fallback=cfg.fixed_fallback)
-
-
 # ------------------------------------------------------------------------------ validation
 
 
-def _check_number(name: str, v: Any, *, positive: bool = True) -> float:
-    if isinstance(v, bool) or not isinstance(v, int | float | np.floating | np.integer):
-        raise TypeError(f"{name} must be a Python or NumPy real number (static), got "
-                        f"{type(v).__name__}: {v!r}")
-    v = float(v)
-    if not np.isfinite(v) or (positive and v <= 0):
-        raise ValueError(f"{name} must be a finite number > 0, got {v!r}")
-    return v
-
-
-def _prepare(func: Callable, y0: PyTree, ts: ArrayLike, args: tuple, *, method: str,
-             adjoint: str, rtol: Any, atol: Any, max_steps: Any, rk4_substeps: Any,
-             precision: Any, backsolve_method: str,
-             u_example: PyTree | None = None) -> tuple[PyTree, Array]:
-    """Host-side checks of everything the docstrings promise; returns (y0, ts) as arrays."""
-    if not callable(func):
-        raise TypeError(f"func must be callable, got {type(func).__name__}")
-    if method not in METHODS:
-        raise ValueError(f"method must be one of {METHODS}, got {method!r}")
-    if adjoint not in ADJOINTS:
-        raise ValueError(f"adjoint must be one of {ADJOINTS}, got {adjoint!r}")
-    if backsolve_method not in BACKSOLVE_METHODS:
-        raise ValueError(f"backsolve_method must be one of {BACKSOLVE_METHODS}, got "
-                         f"{backsolve_method!r}")
+def _check_options(method: Any, controller: Any, adjoint: Any, precision: Any, *,
+                   dense: bool) -> None:
+    """Host-side checks of the option objects' types and of how they combine."""
+    for name, v, cls in (("method", method, Method), ("controller", controller, StepController),
+                         ("adjoint", adjoint, Adjoint)):
+        if not isinstance(v, cls):
+            raise TypeError(f"{name} must be a contactjax.ode.{cls.__name__}, got "
+                            f"{type(v).__name__}: {v!r}")
     if precision not in PRECISIONS:
         raise ValueError(f"precision must be one of {PRECISIONS}, got {precision!r}")
-    _check_number("rtol", rtol)
-    _check_number("atol", atol)
-    for name, v in (("max_steps", max_steps), ("rk4_substeps", rk4_substeps)):
-        if isinstance(v, bool) or not isinstance(v, int | np.integer) or v < 1:
-            raise ValueError(f"{name} must be an int >= 1, got {v!r}")
-    leaves = jax.tree.leaves(y0)
-    if not leaves:
+    fixed = controller.stepping == "fixed"
+    if fixed and method.name not in PAIRS:
+        raise ValueError(f"stepping='fixed' needs an embedded pair, method one of "
+                         f"{tuple(PAIRS)}; got method={method.name!r} (rk4 always steps fixed: "
+                         f"rk4_substeps)")
+    if fixed and adjoint.kind not in ("checkpoint", "direct"):
+        raise ValueError(f"stepping='fixed' supports adjoint 'checkpoint' or 'direct', got "
+                         f"adjoint={adjoint.kind!r}")
+    if method.name == "bosh3" and dense and (not fixed or controller.fallback):
+        raise ValueError("method='bosh3' has no dense output: pass dense=False (land on every "
+                         "save time) or use method='dopri5'")
+
+
+def _prepare(func: Callable, y0: PyTree, ts: ArrayLike, args: tuple,
+             u_example: PyTree | None = None) -> tuple[PyTree, Array]:
+    """Host-side checks of func, y0, ts and func's output; returns (y0, ts) as arrays."""
+    if not callable(func):
+        raise TypeError(f"func must be callable, got {type(func).__name__}")
+    y0 = _check_y0(y0)
+    ts_arr = _check_ts(ts, jnp.result_type(*jax.tree.leaves(y0)))
+    out = _output_shape(func, y0, ts_arr, args if u_example is None else (u_example, *args))
+    s_in, s_out = jax.tree.structure(y0), jax.tree.structure(out)
+    if s_in != s_out:
+        raise ValueError(f"func must return a pytree with the structure of y0: y0 is {s_in}, "
+                         f"func returned {s_out}")
+    for a, b in zip(jax.tree.leaves(y0), jax.tree.leaves(out), strict=True):
+        if a.shape != b.shape:
+            raise ValueError(f"func returned a leaf of shape {b.shape} where y0 has shape "
+                             f"{a.shape}")
+    return y0, ts_arr
+
+
+def _check_y0(y0: PyTree) -> PyTree:
+    """y0 with array leaves, or an error unless it has at least one floating leaf, all floating."""
+    if not jax.tree.leaves(y0):
         raise ValueError("y0 must be a pytree with at least one array leaf, got "
                          f"{jax.tree.structure(y0)}")
     y0 = jax.tree.map(jnp.asarray, y0)
@@ -129,7 +139,11 @@ def _prepare(func: Callable, y0: PyTree, ts: ArrayLike, args: tuple, *, method: 
         if not jnp.issubdtype(x.dtype, jnp.floating):
             raise TypeError(f"every leaf of y0 must be floating point, got dtype {x.dtype} "
                             f"(shape {x.shape}); cast it, e.g. y0.astype(jnp.float32)")
-    dtype = jnp.result_type(*jax.tree.leaves(y0))
+    return y0
+
+
+def _check_ts(ts: ArrayLike, dtype: Any) -> Array:
+    """ts as a [N] array of y0's dtype; concrete ts must be finite and strictly monotone."""
     ts_np = _concrete(ts)
     if ts_np is None:  # traced: checked inside the solve (status INVALID_TS)
         ts_arr = jnp.asarray(ts).astype(dtype)
@@ -146,7 +160,11 @@ def _prepare(func: Callable, y0: PyTree, ts: ArrayLike, args: tuple, *, method: 
         ts_arr = jnp.asarray(ts_np, dtype)
     if ts_arr.ndim != 1 or ts_arr.shape[0] < 2:
         raise ValueError(f"ts must be a 1-D array of at least 2 times, got shape {ts_arr.shape}")
-    fargs = args if u_example is None else (u_example, *args)
+    return ts_arr
+
+
+def _output_shape(func: Callable, y0: PyTree, ts: Array, fargs: tuple) -> PyTree:
+    """jax.eval_shape of func(y0, ts[0], *fargs), its failure re-raised with context."""
     try:
         leaves, treedef = jax.tree.flatten(fargs)
         is_arr = [isinstance(x, jax.Array | np.ndarray | np.generic | float | int | complex)
@@ -157,19 +175,10 @@ def _prepare(func: Callable, y0: PyTree, ts: ArrayLike, args: tuple, *, method: 
             full = [next(it) if a else x for a, x in zip(is_arr, leaves, strict=True)]
             return func(y, t, *jax.tree.unflatten(treedef, full))
 
-        out = jax.eval_shape(shaped, y0, ts_arr[0], [x for a, x in zip(is_arr, leaves,
-                                                                        strict=True) if a])
+        return jax.eval_shape(shaped, y0, ts[0], [x for a, x in zip(is_arr, leaves,
+                                                                    strict=True) if a])
     except Exception as e:  # noqa: BLE001 - re-raised with context
         raise type(e)(f"func(y0, ts[0], *args) failed while checking shapes: {e}") from e
-    s_in, s_out = jax.tree.structure(y0), jax.tree.structure(out)
-    if s_in != s_out:
-        raise ValueError(f"func must return a pytree with the structure of y0: y0 is {s_in}, "
-                         f"func returned {s_out}")
-    for a, b in zip(jax.tree.leaves(y0), jax.tree.leaves(out), strict=True):
-        if a.shape != b.shape:
-            raise ValueError(f"func returned a leaf of shape {b.shape} where y0 has shape "
-                             f"{a.shape}")
-    return y0, ts_arr
 
 
 def _concrete(x: Any) -> np.ndarray | None:
@@ -195,56 +204,29 @@ def _cast_like(out: PyTree, y: PyTree) -> PyTree:
     return jax.tree.map(lambda o, x: o.astype(x.dtype), out, y)
 
 
-class _Fixed(NamedTuple):
-    """The fixed-stepping options of a solve (None in `_run`: adaptive)."""
-
-    steps: int
-    fallback: bool
-
-
-def _check_stepping(method: str, adjoint: str, stepping: Any, steps_per_interval: Any,
-                    fallback: Any) -> _Fixed | None:
-    """Host-side checks of the stepping options; None for adaptive stepping."""
-    if stepping not in STEPPINGS:
-        raise ValueError(f"stepping must be one of {STEPPINGS}, got {stepping!r}")
-    v = steps_per_interval
-    if isinstance(v, bool) or not isinstance(v, int | np.integer) or v < 1:
-        raise ValueError(f"steps_per_interval must be an int >= 1, got {v!r}")
-    if not isinstance(fallback, bool):
-        raise TypeError(f"fallback must be a bool, got {type(fallback).__name__}: {fallback!r}")
-    if stepping == "adaptive":
-        return None
-    if method not in PAIRS:
-        raise ValueError(f"stepping='fixed' needs an embedded pair, method one of "
-                         f"{tuple(PAIRS)}; got method={method!r} (rk4 always steps fixed: "
-                         f"rk4_substeps)")
-    if adjoint not in ("checkpoint", "direct"):
-        raise ValueError(f"stepping='fixed' supports adjoint 'checkpoint' or 'direct', got "
-                         f"adjoint={adjoint!r}")
-    return _Fixed(int(v), fallback)
-
-
-def _run(vf: Callable, y0: PyTree, ts: Array, args: Any, *, method: str, adjoint: str,
-         rtol: float, atol: float, max_steps: int, rk4_substeps: int, land: bool, reset: bool,
-         controller: PIController, backsolve_method: str, fixed: _Fixed | None = None
-         ) -> Solution:
-    if method == "rk4":
-        return _solve_rk4(vf, y0, ts, args, rk4_substeps, checkpoint=adjoint == "checkpoint")
-    opts = Options(rtol=float(rtol), atol=float(atol), max_steps=int(max_steps),
-                   controller=controller, land=land, reset=reset, tableau=PAIRS[method])
+def _run(vf: Callable, y0: PyTree, ts: Array, args: Any, method: Method,
+         controller: StepController, adjoint: Adjoint, *, land: bool, reset: bool) -> Solution:
+    """Dispatches a checked solve to RK4, the adaptive loop's gradient modes or fixed stepping."""
+    if method.name == "rk4":
+        return _solve_rk4(vf, y0, ts, args, method.rk4_substeps,
+                          checkpoint=adjoint.kind == "checkpoint")
+    c = controller
+    opts = Options(rtol=float(c.rtol), atol=float(c.atol), max_steps=int(c.max_steps),
+                   controller=c.pi, land=land, reset=reset, tableau=PAIRS[method.name])
 
     def adaptive():
-        if adjoint == "backsolve":
-            return solve_backsolve(vf, y0, ts, args, opts, back_tableau=PAIRS[backsolve_method])
-        impl = {"checkpoint": solve_checkpoint, "direct": solve_direct}[adjoint]
+        if adjoint.kind == "backsolve":
+            return solve_backsolve(vf, y0, ts, args, opts,
+                                   back_tableau=PAIRS[adjoint.backsolve_method])
+        impl = {"checkpoint": solve_checkpoint, "direct": solve_direct}[adjoint.kind]
         return impl(vf, y0, ts, args, opts)
 
-    if fixed is None:
+    if c.stepping == "adaptive":
         return adaptive()
-    fopts = FixedOptions(rtol=float(rtol), atol=float(atol), steps=fixed.steps,
-                         tableau=PAIRS[method], reset=reset)
-    sol = solve_fixed(vf, y0, ts, args, fopts, adjoint=adjoint)
-    if not fixed.fallback:
+    fopts = FixedOptions(rtol=float(c.rtol), atol=float(c.atol), steps=int(c.steps_per_interval),
+                         tableau=PAIRS[method.name], reset=reset)
+    sol = solve_fixed(vf, y0, ts, args, fopts, adjoint=adjoint.kind)
+    if not c.fallback:
         return sol
     return lax.cond(sol.status == TOLERANCE_EXCEEDED, adaptive, lambda: sol)
 
@@ -302,12 +284,9 @@ def _raise_if_failed(sol: Solution, where: str) -> None:
 # ------------------------------------------------------------------------------ public API
 
 
-def solve(func: Callable, y0: PyTree, ts: ArrayLike, *args: Any, method: str = "dopri5",
-          rtol: float = 1e-5, atol: float = 1e-6, max_steps: int = 1024,
-          adjoint: str = "checkpoint", dense: bool = True, precision: str | None = "highest",
-          rk4_substeps: int = 2, controller: PIController = DEFAULT_CONTROLLER,
-          backsolve_method: str = "dopri5", stepping: str = "adaptive",
-          steps_per_interval: int = 1, fallback: bool = False) -> Solution:
+def solve(func: Callable, y0: PyTree, ts: ArrayLike, *args: Any, method: Method = DOPRI5_METHOD,
+          controller: StepController = DEFAULT_CONTROLLER, adjoint: Adjoint = CHECKPOINT,
+          dense: bool = True, precision: str | None = "highest") -> Solution:
     """Solves dy/dt = func(y, t, *args) and returns y at every ts with status and statistics.
 
     Never raises on numerical failure (works inside jit); bad inputs raise before tracing.
@@ -319,51 +298,40 @@ def solve(func: Callable, y0: PyTree, ts: ArrayLike, *args: Any, method: str = "
       ts: [N] strictly monotone save times (increasing or decreasing), N >= 2.
       *args: extra arguments of func (parameters, controls); gradients flow to their inexact
         leaves in every adjoint mode.
-      method: "dopri5" (adaptive), "bosh3" (adaptive, dense=False only) or "rk4" (fixed step,
-        rk4_substeps per save interval).
-      rtol, atol: the mixed tolerance sc = atol + rtol * max(|y0|, |y1|), static floats > 0.
-      max_steps: bound on attempted steps (accepted + rejected), also the checkpoint buffer size.
-      adjoint: "checkpoint" | "backsolve" | "direct" (contactjax.ode.adjoint explains each).
+      method: Method("dopri5") (adaptive), Method("bosh3") (adaptive, dense=False only) or
+        Method("rk4", rk4_substeps=n) (fixed step, n per save interval).
+      controller: StepController(rtol, atol, max_steps, pi, stepping, steps_per_interval,
+        fallback). stepping="fixed" takes `steps_per_interval` equal steps of the method's pair
+        per save interval, no step-size control (contactjax.ode.fixed; adjoint "checkpoint" or
+        "direct"; `dense` does not apply); the error estimate is checked, not acted on: status
+        TOLERANCE_EXCEEDED when a step's scaled error norm (stats.max_error) exceeds 1, redone
+        adaptively with fallback=True.
+      adjoint: Adjoint("checkpoint" | "backsolve" | "direct", backsolve_method=) (contactjax.ode.
+        adjoint explains each). backsolve_method "bosh3" integrates backsolve's backward pass,
+        which lands on every save time, with Bogacki–Shampine 3(2): half the sequential
+        evaluations per step, as many steps where the save times are dense, more where sparse.
       dense: True interpolates the save times with Dormand–Prince dense output; False clips the
         steps to land on every save time (more steps when save times are dense).
       precision: matmul precision used while tracing func (see module docstring), or None.
-      rk4_substeps: RK4 steps per save interval (method="rk4").
-      controller: PIController constants.
-      backsolve_method: the embedded pair of backsolve's backward solve (adjoint="backsolve"
-        only; same rtol/atol): "dopri5" (the forward's) or "bosh3" (Bogacki–Shampine 3(2),
-        half the sequential evaluations per step). The backward lands on every save time, so
-        with dense save times its steps are bounded by the spacing, not by accuracy, and
-        "bosh3" then takes as many steps for half the cost; with few save times it takes more.
-      stepping: "adaptive", or "fixed": `steps_per_interval` equal steps of the method's pair
-        per save interval, no step-size control (contactjax.ode.fixed; adjoint "checkpoint" or
-        "direct"; `dense` does not apply). The error estimate is checked, not acted on: status
-        TOLERANCE_EXCEEDED when a step's scaled error norm (stats.max_error) exceeds 1.
-      steps_per_interval: steps per save interval with stepping="fixed".
-      fallback: with stepping="fixed", redo a TOLERANCE_EXCEEDED solve adaptively (lax.cond).
 
     Returns:
       Solution(ys: pytree with leading [N]; status: int32; stats: Stats; t_final).
 
     Raises:
-      ValueError / TypeError: non-monotone or non-1-D ts, rtol/atol <= 0, max_steps < 1, unknown
-        method/adjoint/precision/stepping, non-floating y0, func output not matching y0,
-        stepping="fixed" with rk4 or backsolve, steps_per_interval < 1.
+      ValueError / TypeError: non-monotone or non-1-D ts, an option that is not a Method /
+        StepController / Adjoint (each checks its own fields when made: rtol/atol <= 0,
+        max_steps < 1, unknown method/adjoint/stepping), unknown precision, non-floating y0,
+        func output not matching y0, stepping="fixed" with rk4 or backsolve, bosh3 with dense.
     """
-    fixed = _check_stepping(method, adjoint, stepping, steps_per_interval, fallback)
-    if method == "bosh3" and dense and (fixed is None or fixed.fallback):
-        raise ValueError("method='bosh3' has no dense output: pass dense=False (land on every "
-                         "save time) or use method='dopri5'")
-    y0, ts = _prepare(func, y0, ts, args, method=method, adjoint=adjoint, rtol=rtol, atol=atol,
-                      max_steps=max_steps, rk4_substeps=rk4_substeps, precision=precision,
-                      backsolve_method=backsolve_method)
+    _check_options(method, controller, adjoint, precision, dense=dense)
+    y0, ts = _prepare(func, y0, ts, args)
     f = _with_precision(func, precision)
 
     def vf(y, t, seg, a):
         return _cast_like(f(y, t, *a), y)
 
-    return _run(vf, y0, ts, tuple(args), method=method, adjoint=adjoint, rtol=rtol, atol=atol,
-                max_steps=max_steps, rk4_substeps=rk4_substeps, land=not dense, reset=False,
-                controller=controller, backsolve_method=backsolve_method, fixed=fixed)
+    return _run(vf, y0, ts, tuple(args), method, controller, adjoint, land=not dense,
+                reset=False)
 
 
 def odeint(func: Callable, y0: PyTree, ts: ArrayLike, *args: Any, **kwargs: Any) -> PyTree:
@@ -382,12 +350,9 @@ def odeint(func: Callable, y0: PyTree, ts: ArrayLike, *args: Any, **kwargs: Any)
 
 
 def solve_controls(func: Callable, y0: PyTree, ts: ArrayLike, us: PyTree, *args: Any,
-                   method: str = "dopri5", rtol: float = 1e-5, atol: float = 1e-6,
-                   max_steps: int = 1024, adjoint: str = "checkpoint",
-                   precision: str | None = "highest", rk4_substeps: int = 2,
-                   controller: PIController = DEFAULT_CONTROLLER,
-                   backsolve_method: str = "dopri5", stepping: str = "adaptive",
-                   steps_per_interval: int = 1, fallback: bool = False) -> Solution:
+                   method: Method = DOPRI5_METHOD,
+                   controller: StepController = DEFAULT_CONTROLLER,
+                   adjoint: Adjoint = CHECKPOINT, precision: str | None = "highest") -> Solution:
     """Integrates dy/dt = func(y, t, u_i, *args) with u_i held on [ts[i], ts[i+1]].
 
     The solver lands exactly on every ts[i] and restarts there (a fresh f evaluation with the new
@@ -405,7 +370,7 @@ def solve_controls(func: Callable, y0: PyTree, ts: ArrayLike, us: PyTree, *args:
     Raises:
       as `solve`; ValueError if a leaf of us does not have leading size N-1.
     """
-    fixed = _check_stepping(method, adjoint, stepping, steps_per_interval, fallback)
+    _check_options(method, controller, adjoint, precision, dense=False)
     if np.ndim(ts) != 1:
         raise ValueError(f"ts must be a 1-D array of at least 2 times, got shape {np.shape(ts)}")
     n = np.shape(ts)[0]
@@ -418,9 +383,7 @@ def solve_controls(func: Callable, y0: PyTree, ts: ArrayLike, us: PyTree, *args:
             raise ValueError(f"every leaf of us must have a leading axis of len(ts) - 1 = {n - 1} "
                              f"(one control per interval), got shape {u.shape}")
     u_example = jax.tree.map(lambda u: u[0], us)
-    y0, ts = _prepare(func, y0, ts, args, method=method, adjoint=adjoint, rtol=rtol, atol=atol,
-                      max_steps=max_steps, rk4_substeps=rk4_substeps, precision=precision,
-                      backsolve_method=backsolve_method, u_example=u_example)
+    y0, ts = _prepare(func, y0, ts, args, u_example=u_example)
     f = _with_precision(func, precision)
 
     def vf(y, t, seg, a):
@@ -429,9 +392,7 @@ def solve_controls(func: Callable, y0: PyTree, ts: ArrayLike, us: PyTree, *args:
         u = jax.tree.map(lambda x: lax.dynamic_index_in_dim(x, i, keepdims=False), us_)
         return _cast_like(f(y, t, u, *rest), y)
 
-    return _run(vf, y0, ts, (us, *args), method=method, adjoint=adjoint, rtol=rtol, atol=atol,
-                max_steps=max_steps, rk4_substeps=rk4_substeps, land=True, reset=True,
-                controller=controller, backsolve_method=backsolve_method, fixed=fixed)
+    return _run(vf, y0, ts, (us, *args), method, controller, adjoint, land=True, reset=True)
 
 
 def odeint_controls(func: Callable, y0: PyTree, ts: ArrayLike, us: PyTree, *args: Any,

@@ -8,11 +8,11 @@ import scipy.integrate
 import scipy.linalg
 from jax import enable_x64
 
-from contactjax.ode import odeint, solve
+from contactjax.ode import Method, StepController, odeint, solve
 from contactjax.ode.dopri5 import DOPRI5, dense_weights
 from contactjax.ode.runge_kutta import BOSH3, rk_step
 
-TIGHT = dict(rtol=1e-10, atol=1e-12, max_steps=20000)
+TIGHT = dict(controller=StepController(rtol=1e-10, atol=1e-12, max_steps=20000))
 
 
 @pytest.mark.parametrize("dense", [True, False])
@@ -89,8 +89,8 @@ def test_against_scipy_dop853(name):
                                     method="DOP853", t_eval=ts, rtol=1e-12, atol=1e-12)
     assert ref.success
     with enable_x64():
-        sol = solve(f, jnp.asarray(y0, jnp.float64), ts, *args, rtol=1e-11, atol=1e-12,
-                    max_steps=20000)
+        sol = solve(f, jnp.asarray(y0, jnp.float64), ts, *args,
+                    controller=StepController(rtol=1e-11, atol=1e-12, max_steps=20000))
         ys = np.asarray(sol.ys)
     assert int(sol.status) == 0
     assert int(sol.stats.num_accepted) + int(sol.stats.num_rejected) == int(sol.stats.num_steps)
@@ -154,9 +154,9 @@ def test_bosh3_adaptive_against_scipy_and_tolerance():
     ref = scipy.integrate.solve_ivp(lambda t, y: _vdp(y, t, 1.0, xp=np), (0, 10), [2.0, 0.0],
                                     method="DOP853", t_eval=ts, rtol=1e-13, atol=1e-13)
     with enable_x64():
-        kw = dict(rtol=1e-8, atol=1e-8, max_steps=20000, dense=False)
-        sol = solve(_vdp, jnp.array([2.0, 0.0]), ts, 1.0, method="bosh3", **kw)
-        sol5 = solve(_vdp, jnp.array([2.0, 0.0]), ts, 1.0, method="dopri5", **kw)
+        kw = dict(controller=StepController(rtol=1e-8, atol=1e-8, max_steps=20000), dense=False)
+        sol = solve(_vdp, jnp.array([2.0, 0.0]), ts, 1.0, method=Method("bosh3"), **kw)
+        sol5 = solve(_vdp, jnp.array([2.0, 0.0]), ts, 1.0, method=Method("dopri5"), **kw)
     assert int(sol.status) == 0
     np.testing.assert_allclose(sol.ys, ref.y.T, atol=1e-6)
     assert int(sol.stats.num_steps) > 2 * int(sol5.stats.num_steps)
@@ -185,7 +185,7 @@ def test_rk4_convergence_order_and_interface():
         errs = []
         subs = [1, 2, 4]
         for s in subs:
-            sol = solve(f, jnp.array([1.0, 0.0]), ts, method="rk4", rk4_substeps=s)
+            sol = solve(f, jnp.array([1.0, 0.0]), ts, method=Method("rk4", rk4_substeps=s))
             errs.append(float(jnp.max(jnp.abs(sol.ys[:, 0] - np.cos(ts)))))
             assert int(sol.stats.num_fevals) == 4 * 4 * s
     orders = _orders(errs, 1.0 / np.array(subs))
@@ -199,7 +199,8 @@ def test_tolerance_is_respected_and_steps_grow_with_accuracy():
     steps, errs = [], []
     with enable_x64():
         for rtol in (1e-4, 1e-8):
-            sol = solve(_vdp, jnp.array([2.0, 0.0]), ts, 1.0, rtol=rtol, atol=rtol)
+            sol = solve(_vdp, jnp.array([2.0, 0.0]), ts, 1.0,
+                        controller=StepController(rtol=rtol, atol=rtol))
             steps.append(int(sol.stats.num_steps))
             errs.append(np.max(np.abs(np.asarray(sol.ys) - ref.y.T)))
     assert steps[0] < steps[1]
@@ -220,7 +221,7 @@ def test_static_args_int_args_and_decreasing_controls():
 
     ts = np.linspace(1.0, 0.0, 4)
     g = jax.grad(lambda p: jnp.sum(odeint(f, jnp.ones(2), ts, p, Gain(), jnp.int32(2),
-                                          rtol=1e-7, atol=1e-9)))(0.5)
+                                          controller=StepController(rtol=1e-7, atol=1e-9))))(0.5)
     s = 1.0 - ts  # y(t) = exp(4 p (1 - t))
     assert float(g) == pytest.approx(2 * np.sum(4 * s * np.exp(2.0 * s)), rel=1e-5)
     from contactjax.ode import odeint_controls
@@ -228,5 +229,5 @@ def test_static_args_int_args_and_decreasing_controls():
     us = jnp.array([1.0, 2.0, 3.0])
     for method in ("dopri5", "rk4"):
         ys = odeint_controls(lambda y, t, u: u * jnp.ones_like(y), jnp.zeros(2), ts, us,
-                             method=method)
+                             method=Method(method))
         np.testing.assert_allclose(ys[:, 0], [0.0, -1 / 3, -1.0, -2.0], atol=1e-6)

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from jax import enable_x64
 
-from contactjax.ode import solve
+from contactjax.ode import Adjoint, StepController, solve
 
 TS = np.linspace(0.0, 1.0, 6)
 
@@ -23,7 +23,7 @@ def _params(key=0, d=3, h=8):
 def test_jit_and_vmap_equal_eager_per_sample():
     p = _params()
     y0 = jax.random.normal(jax.random.PRNGKey(5), (4, 3)) * jnp.arange(1.0, 5.0)[:, None]
-    run = lambda y: solve(_mlp, y, TS, p, rtol=1e-5, atol=1e-6)  # noqa: E731
+    run = lambda y: solve(_mlp, y, TS, p, controller=StepController(rtol=1e-5, atol=1e-6))  # noqa: E731
     eager = [run(y0[i]) for i in range(4)]
     batched = jax.jit(jax.vmap(run))(y0)
     for i, sol in enumerate(eager):
@@ -43,7 +43,8 @@ def test_batch_as_one_system_matches_per_sample(adjoint):
     with enable_x64():
         p = jax.tree.map(lambda a: a.astype(jnp.float64), _params())
         y0 = jax.random.normal(jax.random.PRNGKey(2), (3, 3), jnp.float64)
-        kw = dict(rtol=1e-9, atol=1e-9, adjoint=adjoint, max_steps=200)
+        kw = dict(controller=StepController(rtol=1e-9, atol=1e-9, max_steps=200),
+                  adjoint=Adjoint(adjoint))
 
         def shared(p):
             return jnp.sum(solve(_mlp, y0, TS, p, **kw).ys ** 2)

@@ -13,13 +13,22 @@ from jax import enable_x64
 from contactjax.ode import (
     SUCCESS,
     TOLERANCE_EXCEEDED,
+    Adjoint,
+    Method,
     ODESolveError,
+    StepController,
     odeint_controls,
     solve,
     solve_controls,
 )
 
-KW = dict(rtol=1e-4, atol=1e-5)
+
+def _kw(**kw):
+    """The controller keyword at the tests' tolerance (rtol 1e-4, atol 1e-5)."""
+    return dict(controller=StepController(rtol=1e-4, atol=1e-5, **kw))
+
+
+FIXED = _kw(stepping="fixed")
 
 
 def _fc(y, t, u, k):
@@ -39,13 +48,13 @@ def test_one_step_per_interval_is_the_adaptive_solve_step_for_step(adjoint):
     with enable_x64():
         ts, us, y0, k = _control_problem()
 
-        def run(y0, us, k, **kw):
-            return solve_controls(_fc, y0, ts, us, k, **KW, **kw)
+        def run(y0, us, k, adjoint="checkpoint", **kw):
+            return solve_controls(_fc, y0, ts, us, k, adjoint=Adjoint(adjoint), **_kw(**kw))
 
         adaptive = run(y0, us, k)
         assert int(adaptive.stats.num_steps) == ts.size - 1  # the premise
         assert int(adaptive.stats.num_rejected) == 0
-        fixed = run(y0, us, k, stepping="fixed", adjoint=adjoint)
+        fixed = run(y0, us, k, adjoint, stepping="fixed")
         assert int(fixed.status) == SUCCESS
         np.testing.assert_allclose(fixed.ys, adaptive.ys, rtol=1e-13, atol=1e-14)
         assert float(fixed.stats.max_error) == pytest.approx(float(adaptive.stats.max_error),
@@ -89,8 +98,9 @@ def test_converges_at_the_pairs_order_on_a_linear_control_system(method, order):
         f = lambda y, t, u, a, b: a @ y + b @ u  # noqa: E731
         for n in steps:
             sol = solve_controls(f, jnp.asarray(y0), ts, jnp.asarray(us), jnp.asarray(a),
-                                 jnp.asarray(b), method=method, stepping="fixed",
-                                 steps_per_interval=n, rtol=1e-6, atol=1e-6)
+                                 jnp.asarray(b), method=Method(method),
+                                 controller=StepController(rtol=1e-6, atol=1e-6,
+                                                           stepping="fixed", steps_per_interval=n))
             errs.append(np.max(np.abs(np.asarray(sol.ys) - exact)))
             norms.append(float(sol.stats.max_error))
             assert int(sol.stats.num_steps) == n * (ts.size - 1)
@@ -104,13 +114,13 @@ def test_converges_at_the_pairs_order_on_a_linear_control_system(method, order):
 def test_error_flag_trips_when_the_steps_are_too_coarse():
     with enable_x64():
         ts, us, y0, k = _control_problem(n_times=6, t_end=2.0)
-        coarse = jax.jit(lambda y: solve_controls(_fc, y, ts, us, k, **KW,
-                                                  stepping="fixed"))(y0)
-        fine = solve_controls(_fc, y0, ts, us, k, **KW, stepping="fixed",
-                              steps_per_interval=8)
-        ref = solve_controls(_fc, y0, ts, us, k, rtol=1e-12, atol=1e-12, max_steps=4000)
+        coarse = jax.jit(lambda y: solve_controls(_fc, y, ts, us, k, **FIXED))(y0)
+        fine = solve_controls(_fc, y0, ts, us, k,
+                              **_kw(stepping="fixed", steps_per_interval=8))
+        ref = solve_controls(_fc, y0, ts, us, k, controller=StepController(
+            rtol=1e-12, atol=1e-12, max_steps=4000))
         with pytest.raises(ODESolveError, match="exceeded the tolerance"):
-            odeint_controls(_fc, y0, ts, us, k, **KW, stepping="fixed")
+            odeint_controls(_fc, y0, ts, us, k, **FIXED)
     assert int(coarse.status) == TOLERANCE_EXCEEDED and float(coarse.stats.max_error) > 1.0
     assert np.all(np.isfinite(np.asarray(coarse.ys)))  # flagged, not poisoned
     assert int(fine.status) == SUCCESS and float(fine.stats.max_error) <= 1.0
@@ -122,7 +132,7 @@ def test_fallback_redoes_a_flagged_solve_adaptively_with_its_gradient():
         ts, us, y0, k = _control_problem(n_times=6, t_end=2.0)
 
         def loss(k, **kw):
-            sol = solve_controls(_fc, y0, ts, us, k, **KW, **kw)
+            sol = solve_controls(_fc, y0, ts, us, k, **_kw(**kw))
             return jnp.sum(sol.ys ** 2), sol
 
         (v_fb, sol_fb), g_fb = jax.jit(jax.value_and_grad(
@@ -130,8 +140,8 @@ def test_fallback_redoes_a_flagged_solve_adaptively_with_its_gradient():
         (v_ad, sol_ad), g_ad = jax.value_and_grad(loss, has_aux=True)(k)
         # not flagged: the fixed solve stands
         ts2, us2, _, _ = _control_problem()
-        kept = solve_controls(_fc, y0, ts2, us2, k, **KW, stepping="fixed", fallback=True)
-        alone = solve_controls(_fc, y0, ts2, us2, k, **KW, stepping="fixed")
+        kept = solve_controls(_fc, y0, ts2, us2, k, **_kw(stepping="fixed", fallback=True))
+        alone = solve_controls(_fc, y0, ts2, us2, k, **FIXED)
     assert int(sol_fb.status) == SUCCESS
     assert int(sol_fb.stats.num_steps) == int(sol_ad.stats.num_steps) > ts.size - 1
     np.testing.assert_allclose(sol_fb.ys, sol_ad.ys, rtol=1e-12)
@@ -147,9 +157,9 @@ def test_without_controls_and_backwards_in_time():
     with enable_x64():
         ts = np.linspace(0.0, 2.0, 6)
         f = lambda y, t, r: -r * y  # noqa: E731
-        fwd = solve(f, jnp.array([1.0, -2.0]), ts, 0.9, stepping="fixed",
-                    steps_per_interval=4)
-        back = solve(f, fwd.ys[-1], ts[::-1], 0.9, stepping="fixed", steps_per_interval=4)
+        four = StepController(stepping="fixed", steps_per_interval=4)
+        fwd = solve(f, jnp.array([1.0, -2.0]), ts, 0.9, controller=four)
+        back = solve(f, fwd.ys[-1], ts[::-1], 0.9, controller=four)
     exact = np.exp(-0.9 * ts)[:, None] * np.array([1.0, -2.0])
     np.testing.assert_allclose(fwd.ys, exact, rtol=1e-7)
     np.testing.assert_allclose(back.ys, exact[::-1], rtol=1e-6)
@@ -159,8 +169,8 @@ def test_without_controls_and_backwards_in_time():
 def test_jit_and_vmap_equal_per_sample_solves():
     ts, us, _, k = _control_problem()
     y0 = jnp.asarray(np.random.default_rng(1).normal(size=(3, 2)), jnp.float32)
-    run = lambda y, u: solve_controls(_fc, y, ts, u, k, **KW, stepping="fixed",  # noqa: E731
-                                      fallback=True)
+    run = lambda y, u: solve_controls(_fc, y, ts, u, k,  # noqa: E731
+                                      **_kw(stepping="fixed", fallback=True))
     us3 = jnp.stack([us, -us, 2 * us]).astype(jnp.float32)
     batched = jax.jit(jax.vmap(run))(y0, us3)
     grad = jax.jit(jax.vmap(jax.grad(lambda y, u: jnp.sum(run(y, u).ys ** 2))))(y0, us3)

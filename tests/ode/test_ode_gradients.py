@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from jax import enable_x64
 
-from contactjax.ode import odeint, odeint_controls
+from contactjax.ode import Adjoint, Method, StepController, odeint, odeint_controls
 
 MODES = ["checkpoint", "backsolve", "direct"]
 # every gradient mode plus backsolve with the Bogacki–Shampine backward pair, RK4, and fixed
@@ -16,23 +16,24 @@ MODES = ["checkpoint", "backsolve", "direct"]
 FIXED = ["fixed-checkpoint", "fixed-direct", "fixed-bosh3"]
 ALL = [*MODES, "backsolve-bosh3", "rk4", *FIXED]
 TS = np.array([0.0, 0.4, 0.5, 1.3, 2.0])
-TOL = dict(rtol=1e-10, atol=1e-10, max_steps=400)
+TOL = StepController(rtol=1e-10, atol=1e-10, max_steps=400)
+TOL3 = StepController(rtol=1e-9, atol=1e-9, max_steps=4000)  # 3rd order: smaller steps
 
 
 def _kw(mode):
     if mode == "rk4":
-        return dict(method="rk4", rk4_substeps=64)
+        return dict(method=Method("rk4", rk4_substeps=64))
     if mode.startswith("fixed-"):
         pair, adjoint = ("bosh3", "checkpoint") if mode == "fixed-bosh3" else (
             "dopri5", mode.removeprefix("fixed-"))
-        return dict(method=pair, adjoint=adjoint, stepping="fixed", steps_per_interval=3)
+        return dict(method=Method(pair), adjoint=Adjoint(adjoint),
+                    controller=StepController(stepping="fixed", steps_per_interval=3))
     if mode.startswith("bosh3-"):  # the Bogacki–Shampine forward (landing) in each mode
-        return dict(method="bosh3", adjoint=mode.removeprefix("bosh3-"), rtol=1e-9, atol=1e-9,
-                    max_steps=4000)
-    if mode == "backsolve-bosh3":  # 3rd order: smaller steps at a given tolerance
-        return dict(adjoint="backsolve", backsolve_method="bosh3", rtol=1e-9, atol=1e-9,
-                    max_steps=4000)
-    return dict(adjoint=mode, **TOL)
+        return dict(method=Method("bosh3"), adjoint=Adjoint(mode.removeprefix("bosh3-")),
+                    controller=TOL3)
+    if mode == "backsolve-bosh3":
+        return dict(adjoint=Adjoint("backsolve", backsolve_method="bosh3"), controller=TOL3)
+    return dict(adjoint=Adjoint(mode), controller=TOL)
 
 
 def _f(y, t, p, scale):
