@@ -28,5 +28,5 @@ from contactjax.data.windows import (
 
 __all__ = ["Batch", "CorruptShardError", "DiskDataset", "ManifestMismatchError", "Pool",
            "all_windows", "check_pool", "frame_stacks", "gather_windows", "generate_dataset",
-           "make_pool", "make_pools", "open_dataset", "pool_counts", "pool_from_record", "sample_batch",
-           "sample_indices", "split_keys", "start_range"]
+           "make_pool", "make_pools", "open_dataset", "pool_counts", "pool_from_record",
+           "sample_batch", "sample_indices", "split_keys", "start_range"]
