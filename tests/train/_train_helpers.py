@@ -12,12 +12,27 @@ import jax.numpy as jnp
 
 from contactjax.config import Config, TrainConfig
 from contactjax.train.engine import FitData, Monitor, Placement
+from contactjax.train.signals import StopFlag
 from contactjax.train.step import Task
 from contactjax.train.trainer import train_task
 
 D = 6
 B = 16
 TERMS = ("mask_m", "dynamics")
+
+
+class StopAfter(StopFlag):
+    """A stop request that arrives after the training loops have asked `calls` times."""
+
+    def __init__(self, calls: int) -> None:
+        super().__init__()
+        self.left = calls
+
+    def __bool__(self) -> bool:
+        self.left -= 1
+        if self.left < 0 and self.signum is None:
+            self.request()
+        return super().__bool__()
 
 
 def make_data(key, n=256):
