@@ -40,8 +40,8 @@ import numpy as np
 
 from contactjax._types import Array, PRNGKey
 from contactjax.config import CostConfig, PlannerConfig, TaskConfig
+from contactjax.control import diagnose, latent, oracle, planners, tasks
 from contactjax.control import env as envlib
-from contactjax.control import latent, oracle, planners, tasks
 from contactjax.control.env import Env, EnvState
 from contactjax.model import api
 from contactjax.sim import controls
@@ -49,13 +49,28 @@ from contactjax.sim import rollout as ro
 from contactjax.sim.scene import N_CTRL, XY_REACH
 
 KINDS = ("latent", "oracle", "hold", "random")
+# the object's true xy and its true mask's xy (diagnose.mask_xy) at the final frame
+FINAL_XY = ("obj_x", "obj_y", "mask_x", "mask_y")
 GRADIENT_PLANNERS = ("grad", "cem_grad")  # need the model's reverse-mode gradient
 
 
-def default_cost(task: str) -> CostConfig:
-    """The cost weights for a task: reach ignores the object (w_e = 0), the push tasks weigh
-    the pusher (whose goal is behind the pushed object) at 0.2 of the object."""
-    return CostConfig(w_m=1.0, w_e=0.0) if task == "reach" else CostConfig()
+# The planner and cost for learned models, tuned on the cpu models' latents (experiments/
+# control_sweep.py; experiments/RESULTS.md, "Control with the cpu models"): one fixed RK4 step
+# per planned action keeps a replanning step a fixed, small cost.
+LATENT_PLANNER = PlannerConfig(ode="rk4", samples=128, elites=16, iterations=4, init_std=1.0)
+LATENT_COST = CostConfig(w_m=0.2)
+# The oracle's, tuned on MJX (experiments/RESULTS.md, "the planners on the oracle"): 16 samples
+# and 2 iterations solve the push with exact dynamics, at an eighth of the default's cost.
+ORACLE_PLANNER = PlannerConfig(samples=16, elites=4, iterations=2)
+
+
+def default_cost(task: str, kind: str = "oracle") -> CostConfig:
+    """The cost weights for a task and controller kind: reach ignores the object (w_e = 0);
+    the push tasks weigh the pusher (whose goal is behind the pushed object) below the object,
+    at LATENT_COST's weights for a learned model."""
+    if task == "reach":
+        return CostConfig(w_m=1.0, w_e=0.0)
+    return LATENT_COST if kind == "latent" else CostConfig()
 
 
 @dataclasses.dataclass(frozen=True)
@@ -88,7 +103,7 @@ class Controller:
                              "planner: MJX's constraint solver (more than one iteration) is a "
                              "lax.while_loop, which JAX cannot differentiate in reverse mode")
         if self.cost is None:
-            object.__setattr__(self, "cost", default_cost(self.task.name))
+            object.__setattr__(self, "cost", default_cost(self.task.name, self.kind))
 
     @property
     def plans(self) -> bool:
@@ -183,7 +198,7 @@ def init_controller(ctrl: Controller, env: Env, model: api.Model | None,
 def init_tracker(b: int) -> Tracker:
     nan = jnp.full((b,), jnp.nan, jnp.float32)
     final = {k: nan for k in ("pos_m", "yaw_rad", "pusher_pos_m", "pusher_yaw_rad",
-                              "finger_rad", "coverage")}
+                              "finger_rad", "coverage", *FINAL_XY)}
     return Tracker(done=jnp.zeros((b,), bool), t_success=jnp.full((b,), -1, jnp.int32),
                    final=final, frames=jnp.zeros((b,), jnp.int32))
 
@@ -264,12 +279,17 @@ def execute(task: TaskConfig, env: Env, state: EnvState, episodes: tasks.Episode
             actions: Array, tracker: Tracker) -> tuple[EnvState, Tracker]:
     """Runs actions [B, F, 5] through the environment and scores each new frame (one program
     per task, whichever controller chose the actions)."""
-    state, _, qpos = envlib.step_many(env, state, actions)
+    state, views, qpos = envlib.step_many(env, state, actions)
     t0 = state.t - actions.shape[1]
+    z_adr = env.facts.object_qpos_adr[0] + 2
 
     def score(tr, f):
         pose = tasks.pose_of(env.facts, qpos[f])
         err = tasks.errors(pose, episodes.goal, episodes.yaw_period, episodes.footprint)
+        m_xy = diagnose.mask_xy(env.render.camera, views.mask_e[f].astype(jnp.float32),
+                                qpos[f][:, z_adr])
+        err = {**err, "obj_x": pose.obj_xy[:, 0], "obj_y": pose.obj_xy[:, 1],
+               "mask_x": m_xy[:, 0], "mask_y": m_xy[:, 1]}
         t = t0 + f + 1
         live = ~tr.done & (t <= task.time_limit_frames)
         ok = tasks.success(task, err) & (state.status == ro.STATUS_OK) & live
@@ -323,6 +343,29 @@ def _records(ctrl: Controller, env: Env, episodes: tasks.Episode, tracker: Track
     return out
 
 
+@jax.jit
+def _object_error(env: Env, masks: Array, state: EnvState) -> Array:
+    """[B] distance from the object's xy in predicted masks [B, 2, H, W] (diagnose.mask_xy) to
+    its true xy in `state`."""
+    a = env.facts.object_qpos_adr[0]
+    q = state.data.qpos
+    xy = diagnose.mask_xy(env.render.camera, masks[:, 1], q[:, a + 2])
+    return jnp.linalg.norm(xy - q[:, a:a + 2], axis=-1)
+
+
+def _add_outcomes(records: list[dict], env: Env, model: api.Model, x_first: Array,
+                  actions: np.ndarray, episodes: tasks.Episode, tracker: Tracker,
+                  goal_x: Array, task: str) -> None:
+    """Adds the model's predicted outcome of the executed actions (control/diagnose.py) to
+    each record."""
+    # an episode ends at frame `frames` (1-based): the rollout's index of that state
+    frames = np.clip(np.asarray(tracker.frames), 0, actions.shape[1])
+    fields = diagnose.outcome_fields(env, model, x_first, actions, frames, goal_x, episodes,
+                                     {k: np.asarray(v) for k, v in tracker.final.items()}, task)
+    for rec, f in zip(records, fields, strict=True):
+        rec.update(f)
+
+
 def _checked_model(ctrl: Controller, env: Env, model: api.Model | None) -> api.Model | None:
     """The model a latent controller plans with (checked against the env), else None."""
     if ctrl.kind != "latent":
@@ -368,30 +411,63 @@ def run_episodes(env: Env, ctrl: Controller, episodes: tasks.Episode, key: PRNGK
     # program (jit's cache tells committed from uncommitted arrays)
     device = next(iter(jax.tree.leaves(env.mx)[0].devices()))
     state, cs, tracker = jax.device_put((state, cs, init_tracker(b)), device)
-    plan_ms, compile_s, frames = [], 0.0, []
-    g = min(video, b)
+    log = _HostLog(b, min(video, b))
+    x_first = (api.encode(model, envlib.observe(env, state).frames) if model is not None
+               else None)
     for r in range(ctrl.n_replans):
         t0 = time.perf_counter()
         actions, cs, masks = jax.block_until_ready(plan_step(ctrl, env, model, state, cs))
-        elapsed = time.perf_counter() - t0
-        if r == 0:
-            compile_s = elapsed
-        else:
-            plan_ms.append(1e3 * elapsed)
+        log.timed(r, time.perf_counter() - t0)
+        live = ~np.asarray(tracker.done)
         state, tracker = execute(ctrl.task, env, state, episodes, actions, tracker)
-        if g:
-            frames.append({"rgb": np.asarray(state.view.rgb[:g]),
-                           "mask_m": np.asarray(state.view.mask_m[:g]),
-                           "mask_e": np.asarray(state.view.mask_e[:g]),
-                           "pred": np.asarray(masks[:g])})
+        log.stepped(env, model, actions, live, masks, state)
         if on_step is not None:
             on_step(r + 1)
         if stop_early and bool(np.all(np.asarray(tracker.done))):
             break
-    return EpisodeOutput(records=_records(ctrl, env, episodes, tracker, state, cs),
-                         plan_ms=plan_ms, compile_s=compile_s, video=frames if g else None)
+    records = _records(ctrl, env, episodes, tracker, state, cs)
+    if model is not None:
+        for rec, e, n in zip(records, log.step_err, log.step_n, strict=True):
+            rec["step_obj_err_m"] = float(e / n) if n else None
+        _add_outcomes(records, env, model, x_first, np.concatenate(log.executed, axis=1),
+                      episodes, tracker, cs.goal.x, ctrl.task.name)
+    return EpisodeOutput(records=records, plan_ms=log.plan_ms, compile_s=log.compile_s,
+                         video=log.frames if log.video else None)
 
 
-__all__ = ["Controller", "CtrlState", "EpisodeOutput", "GRADIENT_PLANNERS", "KINDS", "Tracker",
+class _HostLog:
+    """What `run_episodes` keeps on the host step by step: timings, the executed actions,
+    the model's one-step object errors (sum and count per episode), video frames."""
+
+    def __init__(self, b: int, video: int):
+        self.video = video
+        self.plan_ms, self.compile_s, self.frames, self.executed = [], 0.0, [], []
+        self.step_err, self.step_n = np.zeros(b), np.zeros(b)
+
+    def timed(self, r: int, seconds: float) -> None:
+        if r == 0:
+            self.compile_s = seconds  # the first step compiles
+        else:
+            self.plan_ms.append(1e3 * seconds)
+
+    def stepped(self, env: Env, model: api.Model | None, actions: Array, live: np.ndarray,
+                masks: Array, state: EnvState) -> None:
+        """After a step: live [B] are the episodes not done before it."""
+        self.executed.append(np.asarray(actions))
+        if model is not None:  # the model's prediction of this step's outcome, in metres
+            e = np.asarray(_object_error(env, masks, state))
+            ok = live & np.isfinite(e)
+            self.step_err += np.where(ok, e, 0.0)
+            self.step_n += ok
+        g = self.video
+        if g:
+            self.frames.append({"rgb": np.asarray(state.view.rgb[:g]),
+                                "mask_m": np.asarray(state.view.mask_m[:g]),
+                                "mask_e": np.asarray(state.view.mask_e[:g]),
+                                "pred": np.asarray(masks[:g])})
+
+
+__all__ = ["Controller", "CtrlState", "EpisodeOutput", "GRADIENT_PLANNERS", "KINDS",
+           "LATENT_COST", "LATENT_PLANNER", "ORACLE_PLANNER", "Tracker",
            "default_cost", "execute", "init_controller", "init_tracker", "plan_step",
            "run_episodes"]

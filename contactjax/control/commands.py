@@ -46,7 +46,7 @@ from contactjax._args import UsageError, as_usage_errors, positive_int, seed_int
 from contactjax._figures import write_gif
 from contactjax._files import atomic_write_text
 from contactjax.config import PLANNERS, TASKS, Config, PlannerConfig, TaskConfig, resolve, to_dict
-from contactjax.control import closed_loop, report, tasks
+from contactjax.control import closed_loop, diagnose, report, tasks
 from contactjax.control import env as envlib
 from contactjax.control.closed_loop import GRADIENT_PLANNERS
 from contactjax.model import api
@@ -62,7 +62,8 @@ class ControlPreset:
     Fields:
       episodes, time_limit_frames: the TaskConfig fields of every task's evaluation set.
       batch: episodes run together; gifs: episodes per setup written as GIFs.
-      planner: the PlannerConfig (its kind is set per setup).
+      planner: the PlannerConfig of learned models and the baselines (its kind is set per
+        setup); oracle: the oracle's (None: the same).
     """
 
     episodes: int
@@ -70,6 +71,7 @@ class ControlPreset:
     batch: int
     gifs: int
     planner: PlannerConfig
+    oracle: PlannerConfig | None = None
 
 
 # One entry per `config.PRESETS` name (tests/control/test_control_cli.py checks it), so that
@@ -79,10 +81,11 @@ CONTROL_PRESETS = {
     "quick": ControlPreset(episodes=4, time_limit_frames=60, batch=4, gifs=1,
                            planner=PlannerConfig(horizon=4, action_repeat=3, samples=32,
                                                  elites=4, iterations=3, grad_iterations=5)),
-    # the full evaluation sets with the planners' defaults, for the models of the cpu preset
+    # the full evaluation sets, for the models of the cpu preset: the planner tuned on their
+    # latents (closed_loop.LATENT_PLANNER), the oracle's tuned on MJX (ORACLE_PLANNER)
     "cpu": ControlPreset(episodes=TaskConfig().episodes,
                          time_limit_frames=TaskConfig().time_limit_frames, batch=16, gifs=2,
-                         planner=PlannerConfig()),
+                         planner=closed_loop.LATENT_PLANNER, oracle=closed_loop.ORACLE_PLANNER),
     # TaskConfig's and PlannerConfig's own defaults
     "paper": ControlPreset(episodes=TaskConfig().episodes,
                            time_limit_frames=TaskConfig().time_limit_frames, batch=16, gifs=2,
@@ -97,15 +100,21 @@ class RunSettings:
     Fields:
       out: the output directory.
       seed: the planners' noise seed (the evaluation sets' is TaskConfig.seed).
-      planner: the PlannerConfig (its kind is set per setup).
+      planner: the PlannerConfig (its kind is set per setup); oracle: the oracle's.
       batch: episodes run together; gifs: episodes per setup written as GIFs (the first ones).
     """
 
     out: Path
     seed: int
     planner: PlannerConfig
+    oracle: PlannerConfig
     batch: int
     gifs: int
+
+    def planner_of(self, setup: Setup) -> PlannerConfig:
+        """The PlannerConfig a setup runs (the baselines use only its frames per replan)."""
+        p = self.oracle if setup.kind == "oracle" else self.planner
+        return p if setup.planner == "-" else dataclasses.replace(p, kind=setup.planner)
 
 
 def _choices(allowed: tuple[str, ...], what: str):
@@ -188,8 +197,9 @@ def _settings(args: argparse.Namespace) -> tuple[RunSettings, dict[str, Any]]:
     flags = {"horizon": args.horizon, "action_repeat": args.action_repeat,
              "samples": args.samples, "elites": args.elites, "iterations": args.iterations,
              "grad_iterations": args.grad_iterations}
-    planner = dataclasses.replace(base.planner,
-                                  **{k: v for k, v in flags.items() if v is not None})
+    given = {k: v for k, v in flags.items() if v is not None}
+    planner = dataclasses.replace(base.planner, **given)
+    oracle = dataclasses.replace(base.oracle or base.planner, **given)
     task = {"seed": args.seed,
             "episodes": args.episodes if args.episodes is not None else base.episodes,
             "time_limit_frames": (args.time_limit if args.time_limit is not None
@@ -201,7 +211,7 @@ def _settings(args: argparse.Namespace) -> tuple[RunSettings, dict[str, Any]]:
     gifs = args.gifs if args.gifs is not None else base.gifs
     if gifs < 0:
         raise ValueError(f"--gifs: expected an integer >= 0, got {gifs}")
-    run = RunSettings(out=args.out, seed=args.seed, planner=planner,
+    run = RunSettings(out=args.out, seed=args.seed, planner=planner, oracle=oracle,
                       batch=args.batch if args.batch is not None else base.batch, gifs=gifs)
     return run, task
 
@@ -218,17 +228,22 @@ def _load_learned(run: str, which: str) -> tuple[Any, Any, str]:
     return model, config, name
 
 
-def _env_config(configs: list[Any], fallback: Any) -> Any:
-    """The one environment every setup shares (runs must agree on sim, render and K)."""
-    if not configs:
+def _env_config(learned: list[tuple[Any, Any, str]], fallback: Any) -> Any:
+    """The one environment every setup shares: the first run's (runs must agree on frames,
+    sim, render and K)."""
+    if not learned:
         return fallback
-    first = configs[0]
-    for c in configs[1:]:
+    model0, first, name0 = learned[0]
+    for model, c, name in learned[1:]:
+        if tuple(model.frame_shape) != tuple(model0.frame_shape):
+            raise ValueError(f"--run {name}: its frames {tuple(model.frame_shape)} (K, H, W, C) "
+                             f"do not match those of --run {name0}, "
+                             f"{tuple(model0.frame_shape)}; control them in separate calls")
         if (c.sim, c.render, c.data.K, c.data.stride) != (first.sim, first.render, first.data.K,
                                                           first.data.stride):
-            raise ValueError("--run: the runs were trained on different scenes or frames "
-                             "(sim, render, data.K, data.stride differ); control them in "
-                             "separate calls")
+            raise ValueError(f"--run {name}: trained on another scene than --run {name0} (sim, "
+                             "render, data.K or data.stride differ); control them in separate "
+                             "calls")
     return first
 
 
@@ -282,15 +297,13 @@ def _check_setup_file(d: Path, record: dict) -> None:
 def _run_setup(setup: Setup, env: Any, episodes: Any, model: Any, run: RunSettings,
                bar: Any) -> None:
     """Runs the missing episodes of one setup, batch by batch, writing each when done."""
-    ctrl = closed_loop.Controller(
-        kind=setup.kind, task=setup.task,
-        planner=run.planner if setup.planner == "-" else
-        dataclasses.replace(run.planner, kind=setup.planner))
+    ctrl = closed_loop.Controller(kind=setup.kind, task=setup.task,
+                                  planner=run.planner_of(setup))
     d = run.out / "episodes" / setup.name
     _check_setup_file(d, _setup_record(setup, ctrl, env.config))
     todo = [i for i in range(setup.task.episodes) if not (d / f"ep_{i:05d}.json").is_file()]
     bar.update(setup.task.episodes - len(todo))
-    timings = _read_json(d / "batches.json", [])
+    timings = _finished_batches(d)
     for start in range(0, len(todo), run.batch):
         idx = np.asarray(todo[start:start + run.batch])
         eps = tasks.take(episodes, idx)
@@ -305,11 +318,11 @@ def _run_setup(setup: Setup, env: Any, episodes: Any, model: Any, run: RunSettin
                                            np.asarray(eps.goal_mask_e[j]), setup.task.name)
             write_gif(run.out / "gifs" / setup.name / f"ep_{i:05d}.gif", frames,
                       frame_ms=frame_ms, scale=max(1, 128 // env.config.render.width))
-        for rec in out.records:
-            atomic_write_text(d / f"ep_{rec['index']:05d}.json", json.dumps(rec))
         timings.append({"batch": len(idx), "plan_ms": out.plan_ms,
                         "compile_s": out.compile_s, "episodes": idx.tolist()})
         atomic_write_text(d / "batches.json", json.dumps(timings))
+        for rec in out.records:
+            atomic_write_text(d / f"ep_{rec['index']:05d}.json", json.dumps(rec))
         bar.update(len(idx))
 
 
@@ -317,20 +330,50 @@ def _read_json(path: Path, default: Any) -> Any:
     return json.loads(path.read_text()) if path.is_file() else default
 
 
+def _finished_batches(d: Path) -> list[dict]:
+    """The timings in d/batches.json of batches whose episodes were all written. A batch's
+    timing is written before its episodes, so one cut off (killed) in between is dropped here
+    and runs again: every episode is counted once."""
+    return [t for t in _read_json(d / "batches.json", [])
+            if all((d / f"ep_{i:05d}.json").is_file() for i in t["episodes"])]
+
+
 def collect(out: Path) -> list[dict]:
-    """The summaries of every setup directory under out/episodes (complete or not)."""
-    summaries = []
+    """The summaries of every setup directory under out/episodes (complete or not); a learned
+    model's also sorts its failures (control/diagnose.py) against the oracle's episodes of the
+    same task (its CEM setup's, else any planner's)."""
+    found = []
     for d in sorted((out / "episodes").glob("*/")):
         setup = _read_json(d / "setup.json", None)
         records = [json.loads(p.read_text()) for p in sorted(d.glob("ep_*.json"))]
-        if setup is None or not records:
-            continue
+        if setup is not None and records:
+            found.append((d, setup, records))
+    summaries = []
+    for d, setup, records in found:
         keep = {k: setup[k] for k in ("model", "model_kind", "planner", "task", "time_limit_s",
                                       "frames_per_replan")}
-        s = report.summarize(records, _read_json(d / "batches.json", []), keep)
+        s = report.summarize(records, _finished_batches(d), keep)
         s["complete"] = len(records) == setup["task_config"]["episodes"]
+        if setup["model_kind"] not in BASELINES.values():
+            oracle = _oracle_successes(found, setup)
+            s["failure_classes"] = diagnose.classify(records, oracle,
+                                                     setup["task_config"]["pos_tol_m"])
+            s["oracle_episodes"] = len(oracle)
+            tol = setup["task_config"]["pos_tol_m"]
+            s["model_predicted_success"] = sum(
+                1 for r in records
+                if r.get("model_goal_err_m") is not None and r["model_goal_err_m"] <= tol)
         summaries.append(s)
     return summaries
+
+
+def _oracle_successes(found: list, setup: dict) -> dict[int, bool]:
+    """{episode index: success} of the oracle on the same task settings as `setup`."""
+    same = [(o["planner"] != "cem", recs) for _, o, recs in found
+            if o["model_kind"] == "oracle" and o["task_config"] == setup["task_config"]]
+    if not same:
+        return {}
+    return {r["index"]: bool(r["success"]) for r in min(same, key=lambda x: x[0])[1]}
 
 
 def control_command(args: argparse.Namespace) -> int:
@@ -355,7 +398,7 @@ def control_command(args: argparse.Namespace) -> int:
         if len(set(names)) != len(names):
             raise ValueError(f"--run: two runs share a name {names}; give distinct "
                              f"directories")
-        env_config = _env_config([c for _, c, _ in learned], fallback)
+        env_config = _env_config(learned, fallback)
         setups = _setups(args.task, args.planner, args.model, learned, task_over)
         if not setups:
             raise ValueError(f"--planner {','.join(args.planner)}: the oracle runs the "

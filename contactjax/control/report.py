@@ -21,6 +21,8 @@ from contactjax._figures import pyplot, save_png
 from contactjax._files import atomic_write_text
 
 Z95 = 1.959963984540054  # the standard normal's 97.5% quantile
+DIAGNOSIS = ("step_obj_err_m", "model_outcome_err_m", "model_goal_err_m", "goal_decode_err_m",
+             "mask_xy_err_m")
 
 # mask colours in videos: manipulator blue, object orange, goal outline red
 M_RGB = np.array([0.25, 0.45, 1.0])
@@ -70,6 +72,8 @@ def summarize(records: Sequence[dict], timings: Sequence[dict], setup: dict) -> 
     ms = [m for t in timings for m in t["plan_ms"]]
     med = float(np.median(ms)) if ms else None
     cm = lambda key: _stats([None if r[key] is None else 100 * r[key] for r in records])  # noqa
+    cm_of = lambda key: _stats([None if r.get(key) is None else 100 * r[key]  # noqa: E731
+                                for r in records])
     return {
         **setup,
         "episodes": n, "successes": k, "success_rate": k / n, "success_rate_ci95": [lo, hi],
@@ -82,6 +86,9 @@ def summarize(records: Sequence[dict], timings: Sequence[dict], setup: dict) -> 
         "final_coverage": _stats([r.get("final_coverage") for r in records]),
         "time_to_success_s": _stats([r["time_to_success_s"] for r in records]),
         "pred_err": _stats([r["pred_err"] for r in records]),
+        # control/diagnose.py's measures (learned models on push tasks; older files lack them)
+        **{f"{k[:-2]}_cm": cm_of(k) for k in DIAGNOSIS},
+
         "flagged": sum(int(r["status"] != 0) for r in records),
         "plan_ms_per_step": {"median": med,
                              "p90": float(np.percentile(ms, 90)) if ms else None,
@@ -150,6 +157,7 @@ def write_report(out: Path, summaries: Sequence[dict], notes: Sequence[str] = ()
               "batched replanning step (compile excluded). The one-step latent error is the "
               "mean squared difference between the latent the model predicted for the state "
               "after the executed actions and the encoding of the frames observed there.", ""]
+    lines += _diagnosis_lines(summaries)
     gifs = sorted(p.relative_to(out) for p in (out / "gifs").glob("*/*.gif"))
     if gifs:
         lines += ["## Episodes", "",
@@ -160,6 +168,39 @@ def write_report(out: Path, summaries: Sequence[dict], notes: Sequence[str] = ()
     path = out / "report.md"
     atomic_write_text(path, "\n".join(lines) + "\n")
     return path
+
+
+def _diagnosis_lines(summaries: Sequence[dict]) -> list[str]:
+    """report.md's section on why learned models failed (control/diagnose.py)."""
+    rows = [s for s in summaries if "failure_classes" in s]
+    if not rows:
+        return []
+    head = ("| model | planner | task | failures | sim | task (oracle failed too) | model "
+            "(predicted success) | planner (model predicted failure) | unknown | one-step "
+            "object err cm | model's outcome err cm | model's own distance to goal cm | goal "
+            "decode err cm | mask centroid err cm |")
+    lines = ["## Why the learned models failed", "",
+             "Each failed episode, sorted by measurement (control/diagnose.py): the model "
+             "predicts the executed actions open loop from the first observation; positions "
+             "are the centroids of decoded object masks on the object's plane. *model*: the "
+             "model predicted the object within the tolerance of its goal, the truth was not; "
+             "*planner*: the model itself predicted failure, while the oracle succeeded from "
+             "the same start; *task*: the oracle failed too. Medians over all episodes. The "
+             "one-step object error: at each replanning step, the object in the masks the "
+             "model predicted for the state after the executed actions, against the true "
+             "object there (an episode's mean). The mask centroid error is this measure's own "
+             "error on the true masks.", "",
+             head, "|" + "---|" * (head.count("|") - 1)]
+    for s in rows:
+        c = s["failure_classes"]
+        med = lambda k, s=s: _fmt(s.get(k, {}).get("median"))  # noqa: E731
+        lines.append(
+            f"| {s['model']} | {s['planner']} | {s['task']} | {s['episodes'] - s['successes']} "
+            f"| {c['sim']} | {c['task']} | {c['model']} | {c['planner']} | {c['unknown']} | "
+            f"{med('step_obj_err_cm')} | {med('model_outcome_err_cm')} | "
+            f"{med('model_goal_err_cm')} | "
+            f"{med('goal_decode_err_cm')} | {med('mask_xy_err_cm')} |")
+    return lines + [""]
 
 
 # ---------------------------------------------------------------------------- videos
