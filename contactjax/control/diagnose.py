@@ -12,7 +12,7 @@ probabilities, cast from the camera onto the horizontal plane at the object's he
                           the closed loop uses it)
     model_outcome_err_m   |model's final object xy - true final object xy|   (model error)
     model_goal_err_m      |model's final object xy - its decoded goal's xy|  (what the model
-                          believes is left to do; <= pos_tol: it predicts success)
+                          believes is left to do)
     goal_decode_err_m     |decoded goal's xy - true goal xy|                 (representation)
     mask_xy_err_m         |true final mask's xy - true final object xy|      (this measure's
                           own error: the centroid of the visible pixels is not the centre)
@@ -21,9 +21,11 @@ probabilities, cast from the camera onto the horizontal plane at the object's he
 
     sim      the simulator flagged it (NaN, blow-up, object off the table);
     task     the oracle failed from the same start too: the task or the planner, not the model;
-    model    the model predicted success (model_goal_err_m <= pos_tol) for what in truth failed;
-    planner  the model itself predicted failure: on the model, the planner found no plan that
-             reaches the goal (in time), although the oracle did;
+    model    the model's prediction of the executed plan missed the true outcome by more than
+             the task's tolerance (model_outcome_err_m > pos_tol): it could not tell where its
+             plan took the object, although the oracle reached the goal from this start;
+    planner  the model predicted the outcome within the tolerance, so on the model the plan
+             was known to fall short, and the oracle did better: the planner or the latent cost;
     unknown  no oracle episode from this start, or no position (reach).
 """
 
@@ -125,10 +127,10 @@ def failure_class(record: dict, oracle_success: bool | None, pos_tol_m: float) -
         return "unknown"
     if not oracle_success:
         return "task"
-    believed = record.get("model_goal_err_m")
-    if believed is None:
+    miss = record.get("model_outcome_err_m")
+    if miss is None:
         return "unknown"
-    return "model" if believed <= pos_tol_m else "planner"
+    return "model" if miss > pos_tol_m else "planner"
 
 
 def classify(records: Sequence[dict], oracle: dict[int, bool], pos_tol_m: float

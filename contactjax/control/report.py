@@ -176,16 +176,16 @@ def _diagnosis_lines(summaries: Sequence[dict]) -> list[str]:
     if not rows:
         return []
     head = ("| model | planner | task | failures | sim | task (oracle failed too) | model "
-            "(predicted success) | planner (model predicted failure) | unknown | one-step "
+            "(outcome mispredicted) | planner (outcome predicted) | unknown | one-step "
             "object err cm | model's outcome err cm | model's own distance to goal cm | goal "
             "decode err cm | mask centroid err cm |")
     lines = ["## Why the learned models failed", "",
              "Each failed episode, sorted by measurement (control/diagnose.py): the model "
              "predicts the executed actions open loop from the first observation; positions "
-             "are the centroids of decoded object masks on the object's plane. *model*: the "
-             "model predicted the object within the tolerance of its goal, the truth was not; "
-             "*planner*: the model itself predicted failure, while the oracle succeeded from "
-             "the same start; *task*: the oracle failed too. Medians over all episodes. The "
+             "are the centroids of decoded object masks on the object's plane. *task*: the "
+             "oracle failed from the same start too; else *model*: the model's prediction of "
+             "the executed plan missed the true outcome by more than the task's tolerance; "
+             "else *planner*: the model knew the plan fell short. Medians over all episodes. The "
              "one-step object error: at each replanning step, the object in the masks the "
              "model predicted for the state after the executed actions, against the true "
              "object there (an episode's mean). The mask centroid error is this measure's own "

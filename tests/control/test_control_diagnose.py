@@ -40,9 +40,9 @@ def test_mask_xy_inverts_the_camera_projection_onto_a_plane(env):
     ({"success": False, "status": 2, "model_goal_err_m": 0.0}, True, "sim"),
     ({"success": False, "status": 0, "model_goal_err_m": 0.0}, None, "unknown"),
     ({"success": False, "status": 0, "model_goal_err_m": 0.0}, False, "task"),
-    ({"success": False, "status": 0, "model_goal_err_m": 0.019}, True, "model"),
-    ({"success": False, "status": 0, "model_goal_err_m": 0.021}, True, "planner"),
-    ({"success": False, "status": 0, "model_goal_err_m": None}, True, "unknown"),
+    ({"success": False, "status": 0, "model_outcome_err_m": 0.021}, True, "model"),
+    ({"success": False, "status": 0, "model_outcome_err_m": 0.019}, True, "planner"),
+    ({"success": False, "status": 0, "model_outcome_err_m": None}, True, "unknown"),
 ])
 def test_failure_classes(record, oracle, expected):
     assert diagnose.failure_class(record, oracle, 0.02) == expected
@@ -50,9 +50,9 @@ def test_failure_classes(record, oracle, expected):
 
 def test_classify_counts_failures_against_the_oracle_by_episode():
     recs = [{"index": 0, "success": True, "status": 0},
-            {"index": 1, "success": False, "status": 0, "model_goal_err_m": 0.01},
-            {"index": 2, "success": False, "status": 0, "model_goal_err_m": 0.05},
-            {"index": 3, "success": False, "status": 0, "model_goal_err_m": 0.05}]
+            {"index": 1, "success": False, "status": 0, "model_outcome_err_m": 0.05},
+            {"index": 2, "success": False, "status": 0, "model_outcome_err_m": 0.01},
+            {"index": 3, "success": False, "status": 0, "model_outcome_err_m": 0.05}]
     counts = diagnose.classify(recs, {1: True, 2: True, 3: False}, 0.02)
     assert counts == {"sim": 0, "task": 1, "model": 1, "planner": 1, "unknown": 0}
 
