@@ -113,16 +113,21 @@ def label(s: dict) -> str:
 
 def plot_success(path: Path, summaries: Sequence[dict]) -> Path:
     """success-vs-time plot (one line per setup) as a PNG."""
-    fig, ax = pyplot().subplots(figsize=(7, 4.2))
+    plt = pyplot()
+    fig, ax = plt.subplots(figsize=(9, 4.2))
     t_max = max(s["time_limit_s"] for s in summaries)
     times = np.linspace(0.0, t_max, 200)
-    for s in summaries:
-        ax.step(times, success_curve(s, times), where="post", label=label(s))
+    # a colour per setup (tab10's repeat after ten), a line style per task
+    colors = plt.get_cmap("tab10" if len(summaries) <= 10 else "tab20")
+    styles = {"push": "-", "push_pose": "--", "reach": ":"}
+    for i, s in enumerate(summaries):
+        ax.step(times, success_curve(s, times), where="post", label=label(s),
+                color=colors(i % colors.N), linestyle=styles.get(s["task"], "-."))
     ax.set_xlabel("simulated time (s)")
     ax.set_ylabel("fraction of episodes succeeded")
     ax.set_ylim(-0.02, 1.02)
     ax.grid(alpha=0.3)
-    ax.legend(fontsize=7, loc="upper left")
+    ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0))
     fig.tight_layout()
     return save_png(fig, path, dpi=110)
 
