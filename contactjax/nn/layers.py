@@ -251,6 +251,16 @@ def _conv_out(n: int, k: int, s: int, lo: int, hi: int) -> int:
 _NHWC = ("NHWC", "HWIO", "NHWC")
 
 
+def _kernel_params(key: PRNGKey, w_shape: tuple[int, ...], use_bias: bool, w_init: Initializer,
+                   b_init: Initializer, dtype: Any) -> dict[str, Array]:
+    """{"w": w_shape, "b": [w_shape[-1]] if use_bias} from one split of `key`."""
+    kw_, kb = jax.random.split(key)
+    params = {"w": w_init(kw_, w_shape, dtype)}
+    if use_bias:
+        params["b"] = b_init(kb, (w_shape[-1],), dtype)
+    return params
+
+
 def Conv2D(out_channels: int, kernel_size: int | Sequence[int] = 3, *,
            stride: int | Sequence[int] = 1, padding: Padding = "SAME", use_bias: bool = True,
            w_init: Initializer | str = lecun_normal, b_init: Initializer = zeros,
@@ -281,10 +291,8 @@ def Conv2D(out_channels: int, kernel_size: int | Sequence[int] = 3, *,
         if min(hw) < 1:
             raise ValueError(f"Conv2D: input {in_shape} is smaller than kernel {k} "
                              f"with padding {pads}")
-        kw_, kb = jax.random.split(key)
-        params = {"w": w_init(kw_, (k[0], k[1], c, out_channels), dtype)}
-        if use_bias:
-            params["b"] = b_init(kb, (out_channels,), dtype)
+        params = _kernel_params(key, (k[0], k[1], c, out_channels), use_bias, w_init, b_init,
+                                dtype)
         return (b, hw[0], hw[1], out_channels), params
 
     def apply(params: PyTree, x: Array) -> Array:
@@ -388,33 +396,37 @@ def ConvTranspose2D(out_channels: int, kernel_size: int | Sequence[int] = 4, *,
         out_hw, _ = _transpose_geometry((h, w), k, s, padding)
         if min(out_hw) < 1:
             raise ValueError(f"ConvTranspose2D: input {in_shape} gives empty output {out_hw}")
-        kw_, kb = jax.random.split(key)
-        params = {"w": w_init(kw_, (k[0], k[1], c, out_channels), dtype)}
-        if use_bias:
-            params["b"] = b_init(kb, (out_channels,), dtype)
+        params = _kernel_params(key, (k[0], k[1], c, out_channels), use_bias, w_init, b_init,
+                                dtype)
         return (b, out_hw[0], out_hw[1], out_channels), params
 
     def apply(params: PyTree, x: Array) -> Array:
-        bsz, h, wd, cin = x.shape
-        out_hw, pads = _transpose_geometry((h, wd), k, s, padding)
-        ph = [_phases(n, n_out, kk, ss, lo) for n, n_out, kk, ss, (lo, _)
-              in zip((h, wd), out_hw, k, s, pads, strict=True)]
-        # Kernel [L_h, L_w, C_in, s_h * s_w * C_out] from w and one zero tap per axis.
-        w = jnp.pad(params["w"], ((0, 1), (0, 1), (0, 0), (0, 0)))
-        w = w[jnp.asarray(ph[0].taps)][:, :, jnp.asarray(ph[1].taps)]  # [Lh, sh, Lw, sw, I, O]
-        w = w.transpose(0, 2, 4, 1, 3, 5).reshape(len(ph[0].taps), len(ph[1].taps), cin, -1)
-        # Negative pads (inputs no phase reads) crop before the conv, which pads only.
-        (th, bh), (lw, rw) = ph[0].pad, ph[1].pad
-        x = x[:, max(-th, 0):h - max(-bh, 0), max(-lw, 0):wd - max(-rw, 0)]
-        z = lax.conv_general_dilated(x, w, window_strides=(1, 1),
-                                     padding=[(max(p.pad[0], 0), max(p.pad[1], 0)) for p in ph],
-                                     dimension_numbers=_NHWC)
-        qh, qw = ph[0].n_phase, ph[1].n_phase
-        y = z.reshape(bsz, qh, qw, s[0], s[1], -1).transpose(0, 1, 3, 2, 4, 5)
-        y = y.reshape(bsz, qh * s[0], qw * s[1], -1)[:, :out_hw[0], :out_hw[1]]
+        y = _conv_transpose_subpixel(params["w"], x, k, s, padding)
         return y + params["b"] if use_bias else y
 
     return Layer(init, apply, "convT")
+
+
+def _conv_transpose_subpixel(w: Array, x: Array, k: tuple[int, int], s: tuple[int, int],
+                             padding: Padding) -> Array:
+    """ConvTranspose2D without its bias: the output phases as one conv, then interleaved."""
+    bsz, h, wd, cin = x.shape
+    out_hw, pads = _transpose_geometry((h, wd), k, s, padding)
+    ph = [_phases(n, n_out, kk, ss, lo) for n, n_out, kk, ss, (lo, _)
+          in zip((h, wd), out_hw, k, s, pads, strict=True)]
+    # Kernel [L_h, L_w, C_in, s_h * s_w * C_out] from w and one zero tap per axis.
+    w = jnp.pad(w, ((0, 1), (0, 1), (0, 0), (0, 0)))
+    w = w[jnp.asarray(ph[0].taps)][:, :, jnp.asarray(ph[1].taps)]  # [Lh, sh, Lw, sw, I, O]
+    w = w.transpose(0, 2, 4, 1, 3, 5).reshape(len(ph[0].taps), len(ph[1].taps), cin, -1)
+    # Negative pads (inputs no phase reads) crop before the conv, which pads only.
+    (th, bh), (lw, rw) = ph[0].pad, ph[1].pad
+    x = x[:, max(-th, 0):h - max(-bh, 0), max(-lw, 0):wd - max(-rw, 0)]
+    z = lax.conv_general_dilated(x, w, window_strides=(1, 1),
+                                 padding=[(max(p.pad[0], 0), max(p.pad[1], 0)) for p in ph],
+                                 dimension_numbers=_NHWC)
+    qh, qw = ph[0].n_phase, ph[1].n_phase
+    y = z.reshape(bsz, qh, qw, s[0], s[1], -1).transpose(0, 1, 3, 2, 4, 5)
+    return y.reshape(bsz, qh * s[0], qw * s[1], -1)[:, :out_hw[0], :out_hw[1]]
 
 
 def Upsample2D(factor: int = 2) -> Layer:

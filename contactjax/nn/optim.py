@@ -267,69 +267,103 @@ def adamw(lr: ArrayLike = 1e-3, *, b1: ArrayLike = 0.9, b2: ArrayLike = 0.999,
                            clip_norm=math.inf if clip_norm is None else clip_norm)
     for name, value in defaults._asdict().items():
         _check_hparam(name, value)
+    rule = _Rule(schedule, mask_fn, skip_nonfinite)
 
     def init(params: PyTree, **overrides: ArrayLike) -> AdamState:
         """A fresh state for `params`; keyword arguments override `defaults` (may be traced)."""
-        unknown = set(overrides) - set(AdamHParams._fields)
-        if unknown:
-            raise ValueError(f"adamw.init: unknown hyper-parameters {sorted(unknown)}; "
-                             f"expected some of {AdamHParams._fields}")
-        for name, value in overrides.items():
-            _check_hparam(name, value)
-        hp = AdamHParams(*(jnp.asarray(v, jnp.float32)
-                           for v in defaults._replace(**overrides)))
-        zeros = jax.tree_util.tree_map(jnp.zeros_like, params)
-        return AdamState(step=jnp.zeros((), jnp.int32), mu=zeros,
-                         nu=jax.tree_util.tree_map(jnp.zeros_like, params),
-                         n_skipped=jnp.zeros((), jnp.int32), hparams=hp)
+        return _init_state(defaults, params, overrides)
 
     def update(grads: PyTree, state: AdamState,
                params: PyTree) -> tuple[PyTree, AdamState, UpdateInfo]:
         """One step. grads/params: same structure. Returns (params, state, UpdateInfo)."""
         with jax.named_scope("optimizer"):  # profiles attribute the ops by scope
-            return _update(grads, state, params)
-
-    def _update(grads: PyTree, state: AdamState,
-                params: PyTree) -> tuple[PyTree, AdamState, UpdateInfo]:
-        hp = state.hparams
-        grads, gnorm = clip_by_global_norm(grads, hp.clip_norm)
-        finite = jnp.isfinite(gnorm)
-        # A skipped step runs the same elementwise update with b1 = b2 = 1, g = 0 and a zero
-        # step for p, which returns m, v and p exactly. Selecting between the new and the old
-        # moments instead made XLA copy every donated moment leaf before updating it (one copy
-        # kernel each, the whole optimizer state re-read and re-written per step).
-        skip = ~finite if skip_nonfinite else jnp.zeros((), bool)
-        b1 = jnp.where(skip, 1.0, hp.b1)
-        b2 = jnp.where(skip, 1.0, hp.b2)
-        t = (state.step + 1).astype(jnp.float32)
-        lr_t = schedule(state.step, hp.lr)
-        bc1 = 1.0 - hp.b1 ** t
-        bc2 = 1.0 - hp.b2 ** t
-        treedef = jax.tree_util.tree_structure(params)
-        decay = _static_mask(mask_fn(params), treedef)
-
-        def leaf(p, g, m, v, d):
-            if skip_nonfinite:
-                g = jnp.where(skip, jnp.zeros_like(g), g)
-            m = b1.astype(m.dtype) * m + (1.0 - b1).astype(m.dtype) * g
-            v = b2.astype(v.dtype) * v + (1.0 - b2).astype(v.dtype) * jnp.square(g)
-            u = (m / bc1) / (jnp.sqrt(v / bc2) + hp.eps)
-            if d:
-                u = u + hp.weight_decay * p
-            return (p - jnp.where(skip, 0.0, lr_t * u).astype(p.dtype)), m, v
-
-        flat = [treedef.flatten_up_to(x) for x in (params, grads, state.mu, state.nu)]
-        out = [leaf(*args) for args in zip(*flat, decay, strict=True)]
-        new_p, new_m, new_v = (treedef.unflatten([o[i] for o in out]) for i in range(3))
-        if skip_nonfinite:
-            step = state.step + finite.astype(jnp.int32)
-            n_skipped = state.n_skipped + (~finite).astype(jnp.int32)
-        else:
-            step, n_skipped = state.step + 1, state.n_skipped
-        new_state = AdamState(step=step, mu=new_m, nu=new_v, n_skipped=n_skipped, hparams=hp)
-        return new_p, new_state, UpdateInfo(grad_norm=gnorm, lr=lr_t, skipped=skip)
+            return _update(rule, grads, state, params)
 
     return Optimizer(init, update, defaults)
+
+
+class _Rule(NamedTuple):
+    """The static part of an AdamW update: the schedule, which leaves decay, the guard."""
+
+    schedule: Schedule
+    mask_fn: Callable[[PyTree], PyTree]
+    skip_nonfinite: bool
+
+
+def _init_state(defaults: AdamHParams, params: PyTree,
+                overrides: dict[str, ArrayLike]) -> AdamState:
+    """Zero moments and counters; the hyper-parameters are `defaults` with `overrides`."""
+    unknown = set(overrides) - set(AdamHParams._fields)
+    if unknown:
+        raise ValueError(f"adamw.init: unknown hyper-parameters {sorted(unknown)}; "
+                         f"expected some of {AdamHParams._fields}")
+    for name, value in overrides.items():
+        _check_hparam(name, value)
+    hp = AdamHParams(*(jnp.asarray(v, jnp.float32)
+                       for v in defaults._replace(**overrides)))
+    zeros = jax.tree_util.tree_map(jnp.zeros_like, params)
+    return AdamState(step=jnp.zeros((), jnp.int32), mu=zeros,
+                     nu=jax.tree_util.tree_map(jnp.zeros_like, params),
+                     n_skipped=jnp.zeros((), jnp.int32), hparams=hp)
+
+
+class _StepScalars(NamedTuple):
+    """What every leaf's update of one step shares (b1 = b2 = 1 on a skipped step)."""
+
+    b1: Array
+    b2: Array
+    bc1: Array  # 1 - b1^t, of the state's b1
+    bc2: Array
+    lr_t: Array
+    skip: Array
+    hp: AdamHParams
+
+
+def _update(rule: _Rule, grads: PyTree, state: AdamState,
+            params: PyTree) -> tuple[PyTree, AdamState, UpdateInfo]:
+    """One AdamW step of every leaf, and the counters (module docstring)."""
+    hp = state.hparams
+    grads, gnorm = clip_by_global_norm(grads, hp.clip_norm)
+    finite = jnp.isfinite(gnorm)
+    # A skipped step runs the same elementwise update with b1 = b2 = 1, g = 0 and a zero
+    # step for p, which returns m, v and p exactly. Selecting between the new and the old
+    # moments instead made XLA copy every donated moment leaf before updating it (one copy
+    # kernel each, the whole optimizer state re-read and re-written per step).
+    skip = ~finite if rule.skip_nonfinite else jnp.zeros((), bool)
+    b1 = jnp.where(skip, 1.0, hp.b1)
+    b2 = jnp.where(skip, 1.0, hp.b2)
+    t = (state.step + 1).astype(jnp.float32)
+    lr_t = rule.schedule(state.step, hp.lr)
+    bc1 = 1.0 - hp.b1 ** t
+    bc2 = 1.0 - hp.b2 ** t
+    treedef = jax.tree_util.tree_structure(params)
+    decay = _static_mask(rule.mask_fn(params), treedef)
+    sc = _StepScalars(b1, b2, bc1, bc2, lr_t, skip, hp)
+
+    flat = [treedef.flatten_up_to(x) for x in (params, grads, state.mu, state.nu)]
+    out = [_leaf_update(sc, rule.skip_nonfinite, *args)
+           for args in zip(*flat, decay, strict=True)]
+    new_p, new_m, new_v = (treedef.unflatten([o[i] for o in out]) for i in range(3))
+    if rule.skip_nonfinite:
+        step = state.step + finite.astype(jnp.int32)
+        n_skipped = state.n_skipped + (~finite).astype(jnp.int32)
+    else:
+        step, n_skipped = state.step + 1, state.n_skipped
+    new_state = AdamState(step=step, mu=new_m, nu=new_v, n_skipped=n_skipped, hparams=hp)
+    return new_p, new_state, UpdateInfo(grad_norm=gnorm, lr=lr_t, skipped=skip)
+
+
+def _leaf_update(sc: _StepScalars, skip_nonfinite: bool, p: Array, g: Array, m: Array,
+                 v: Array, decays: bool) -> tuple[Array, Array, Array]:
+    """(p, m, v) of one leaf after the step."""
+    if skip_nonfinite:
+        g = jnp.where(sc.skip, jnp.zeros_like(g), g)
+    m = sc.b1.astype(m.dtype) * m + (1.0 - sc.b1).astype(m.dtype) * g
+    v = sc.b2.astype(v.dtype) * v + (1.0 - sc.b2).astype(v.dtype) * jnp.square(g)
+    u = (m / sc.bc1) / (jnp.sqrt(v / sc.bc2) + sc.hp.eps)
+    if decays:
+        u = u + sc.hp.weight_decay * p
+    return (p - jnp.where(sc.skip, 0.0, sc.lr_t * u).astype(p.dtype)), m, v
 
 
 def adam(lr: ArrayLike = 1e-3, *, b1: ArrayLike = 0.9, b2: ArrayLike = 0.999,
