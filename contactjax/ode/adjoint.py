@@ -27,14 +27,14 @@ and boolean leaves are passed through. ts gets a zero cotangent.
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
 from jax import lax
 
 from contactjax._types import PyTree
-from contactjax.ode._loop import SUCCESS, VF, Options, Solution, integrate
+from contactjax.ode._loop import SUCCESS, VF, Options, Record, Solution, integrate
 from contactjax.ode.dopri5 import DOPRI5, ButcherTableau, dense_weights
 from contactjax.ode.runge_kutta import rk_stages
 
@@ -70,7 +70,6 @@ def solve_direct(vf: VF, y0: PyTree, ts: jax.Array, args: Any, opts: Options) ->
 def solve_checkpoint(vf: VF, y0: PyTree, ts: jax.Array, args: Any, opts: Options) -> Solution:
     """Forward while_loop; backward through stored accepted steps (ACA)."""
     diff, other, treedef = partition(args)
-    tab = opts.tableau
 
     def vf_parts(y, t, seg, d):
         return vf(y, t, seg, combine_parts(d, other, treedef))
@@ -85,67 +84,87 @@ def solve_checkpoint(vf: VF, y0: PyTree, ts: jax.Array, args: Any, opts: Options
         return sol, (rec, ts, d, y_end, sol.t_final)
 
     def bwd(res, cot):
-        rec, ts, d, y_end, t_end = res
-        ybar = cot.ys
-        b = tab.b
-        s = len(tab.c)
-        dtype = rec.h.dtype
-
-        def save_weights(k):
-            """Masks and dense weights of the save times interpolated in accepted step k (in
-            land mode the save times are step ends: the weights are b)."""
-            m = ((rec.save_step == k) & (k >= 0)).astype(dtype)  # [N]
-            w = jnp.asarray(tab.b, dtype)[None] if opts.land else dense_weights(rec.save_theta)
-            return m, w * m[:, None]  # [N, s]
-
-        def cot_last_stage(k):
-            """h_k Σ_i w_7(θ_i) ȳ_i: the cotangent of step k's FSAL stage k_7 = f(y_{k+1})."""
-            _, w = save_weights(k)
-            h = jnp.where(k >= 0, rec.h[jnp.maximum(k, 0)], 0.0)
-            return jax.tree.map(lambda yb: h * jnp.tensordot(w[:, s - 1].astype(yb.dtype), yb, 1),
-                                ybar)
-
-        # k_7 of step k is k_1 of step k+1 (FSAL), so its cotangent is pulled through with step
-        # k+1's k_1 and the backward recomputes 6 stages, not 7. In land mode w_7(1) = b_7 = 0.
-        # The last step's k_7 = f(y_end) gets one vjp here.
-        dense = not opts.land
-        last = rec.n_accepted - 1
-        if dense:
-            _, vjp_end = jax.vjp(
-                lambda y, dd: vf_parts(y, t_end, rec.seg[jnp.maximum(last, 0)], dd), y_end, d)
-            a0, g0 = vjp_end(cot_last_stage(last))
-        else:
-            a0 = jax.tree.map(jnp.zeros_like, y0_like(ybar))
-            g0 = jax.tree.map(jnp.zeros_like, d)
-
-        def body(c):
-            k, a, g = c
-            t_k, h_k, seg_k = rec.t[k], rec.h[k], rec.seg[k]
-            y_k = jax.tree.map(lambda buf: buf[k], rec.y)
-            m, w = save_weights(k)
-            big_a = jax.tree.map(lambda yb: jnp.tensordot(m.astype(yb.dtype), yb, 1), ybar)
-            big_c = jax.tree.map(lambda yb: jnp.tensordot(w.T.astype(yb.dtype), yb, 1), ybar)
-
-            def stages(y, dd):
-                fn = lambda yy, tt: vf_parts(yy, tt, seg_k, dd)  # noqa: E731
-                return rk_stages(fn, t_k, y, fn(y, t_k), h_k, tab, n_stages=s - 1)
-
-            _, vjp = jax.vjp(stages, y_k, d)
-            cot_ks = [jax.tree.map(lambda a_, c_, j=j: (h_k * (b[j] * a_ + c_[j])).astype(a_.dtype),
-                                   a, big_c) for j in range(s - 1)]
-            if dense:
-                cot_ks[0] = jax.tree.map(jnp.add, cot_ks[0], cot_last_stage(k - 1))
-            dy, dd = vjp(cot_ks)
-            a = jax.tree.map(lambda a_, x, z: a_ + x + z, a, big_a, dy)
-            g = jax.tree.map(lambda g_, z: g_ + z, g, dd)
-            return k - 1, a, g
-
-        _, a, g = lax.while_loop(lambda c: c[0] >= 0, body, (last, a0, g0))
-        a = jax.tree.map(lambda a_, yb: a_ + yb[0], a, ybar)
-        return a, jnp.zeros_like(ts), g
+        return _checkpoint_bwd(vf_parts, opts, res, cot.ys)
 
     run.defvjp(fwd, bwd)
     return run(y0, ts, diff)
+
+
+class _Backward(NamedTuple):
+    """What every step of the checkpoint adjoint's backward loop reads."""
+
+    vf: VF           # the field of (y, t, seg, differentiable args)
+    rec: Record      # the forward's accepted steps
+    tab: ButcherTableau
+    land: bool       # save times are step ends (opts.land)
+    ybar: PyTree     # the cotangent of Solution.ys, [N, ...] leaves
+    d: list          # the differentiable leaves of args
+
+
+def _checkpoint_bwd(vf_parts: VF, opts: Options, res: tuple, ybar: PyTree) -> tuple:
+    """The cotangents of (y0, ts, differentiable args) from that of Solution.ys."""
+    rec, ts, d, y_end, t_end = res
+    bk = _Backward(vf_parts, rec, opts.tableau, opts.land, ybar, d)
+    # k_7 of step k is k_1 of step k+1 (FSAL), so its cotangent is pulled through with step
+    # k+1's k_1 and the backward recomputes 6 stages, not 7. In land mode w_7(1) = b_7 = 0.
+    # The last step's k_7 = f(y_end) gets one vjp here.
+    last = rec.n_accepted - 1
+    if not opts.land:
+        _, vjp_end = jax.vjp(
+            lambda y, dd: vf_parts(y, t_end, rec.seg[jnp.maximum(last, 0)], dd), y_end, d)
+        a0, g0 = vjp_end(_cot_last_stage(bk, last))
+    else:
+        a0 = jax.tree.map(jnp.zeros_like, y0_like(ybar))
+        g0 = jax.tree.map(jnp.zeros_like, d)
+    _, a, g = lax.while_loop(lambda c: c[0] >= 0, lambda c: _backward_step(bk, c),
+                             (last, a0, g0))
+    a = jax.tree.map(lambda a_, yb: a_ + yb[0], a, ybar)
+    return a, jnp.zeros_like(ts), g
+
+
+def _save_weights(bk: _Backward, k: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """Masks and dense weights of the save times interpolated in accepted step k (in land mode
+    the save times are step ends: the weights are b)."""
+    dtype = bk.rec.h.dtype
+    m = ((bk.rec.save_step == k) & (k >= 0)).astype(dtype)  # [N]
+    w = jnp.asarray(bk.tab.b, dtype)[None] if bk.land else dense_weights(bk.rec.save_theta)
+    return m, w * m[:, None]  # [N, s]
+
+
+def _cot_last_stage(bk: _Backward, k: jax.Array) -> PyTree:
+    """h_k Σ_i w_7(θ_i) ȳ_i: the cotangent of step k's FSAL stage k_7 = f(y_{k+1})."""
+    s = len(bk.tab.c)
+    _, w = _save_weights(bk, k)
+    h = jnp.where(k >= 0, bk.rec.h[jnp.maximum(k, 0)], 0.0)
+    return jax.tree.map(lambda yb: h * jnp.tensordot(w[:, s - 1].astype(yb.dtype), yb, 1),
+                        bk.ybar)
+
+
+def _backward_step(bk: _Backward, c: tuple) -> tuple:
+    """(k, a, g) -> (k - 1, a, g): the cotangent pulled back through accepted step k."""
+    k, a, g = c
+    rec, tab, ybar = bk.rec, bk.tab, bk.ybar
+    b = tab.b
+    s = len(tab.c)
+    t_k, h_k, seg_k = rec.t[k], rec.h[k], rec.seg[k]
+    y_k = jax.tree.map(lambda buf: buf[k], rec.y)
+    m, w = _save_weights(bk, k)
+    big_a = jax.tree.map(lambda yb: jnp.tensordot(m.astype(yb.dtype), yb, 1), ybar)
+    big_c = jax.tree.map(lambda yb: jnp.tensordot(w.T.astype(yb.dtype), yb, 1), ybar)
+
+    def stages(y, dd):
+        fn = lambda yy, tt: bk.vf(yy, tt, seg_k, dd)  # noqa: E731
+        return rk_stages(fn, t_k, y, fn(y, t_k), h_k, tab, n_stages=s - 1)
+
+    _, vjp = jax.vjp(stages, y_k, bk.d)
+    cot_ks = [jax.tree.map(lambda a_, c_, j=j: (h_k * (b[j] * a_ + c_[j])).astype(a_.dtype),
+                           a, big_c) for j in range(s - 1)]
+    if not bk.land:
+        cot_ks[0] = jax.tree.map(jnp.add, cot_ks[0], _cot_last_stage(bk, k - 1))
+    dy, dd = vjp(cot_ks)
+    a = jax.tree.map(lambda a_, x, z: a_ + x + z, a, big_a, dy)
+    g = jax.tree.map(lambda g_, z: g_ + z, g, dd)
+    return k - 1, a, g
 
 
 def y0_like(ys: PyTree) -> PyTree:
