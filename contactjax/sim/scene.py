@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import enum
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import mujoco
 import numpy as np
@@ -353,15 +354,19 @@ def _object_geom_xml(i: int, o, size: float) -> tuple[str, float]:
     return f'<geom type="mesh" mesh="mesh{i}" {common}/>', 0.0  # height fixed after compiling
 
 
-def _scene_xml(config, mesh_data: dict, compound: dict) -> str:
-    c = config
-    cam = c.camera
+def _slide_gains(c) -> tuple[float, float, float, float]:
+    """(kxy, kz, cxy, cz): stiffness and damping of the pusher's centring slide springs."""
     kxy = c.actuator_force / XY_REACH
     kz = c.actuator_force / Z_REACH
     m_all = PUSHER_MASS + FINGER_MASS
     # near-critical damping of the slide springs (zeta ~ 0.7): damped, not sluggish
     cxy = 1.4 * np.sqrt(kxy * (m_all + SLIDE_ARMATURE))
     cz = 1.4 * np.sqrt(kz * (m_all + SLIDE_ARMATURE))
+    return kxy, kz, cxy, cz
+
+
+def _objects_xml(c, mesh_data: dict, compound: dict) -> tuple[list[str], list[str]]:
+    """(asset elements: meshes, then compounds' parts; one free body element per object)."""
     assets = []
     for i, (verts, faces) in mesh_data.items():
         scale = c.objects[i].size_range[0]
@@ -378,28 +383,18 @@ def _scene_xml(config, mesh_data: dict, compound: dict) -> str:
             geom, z = _object_geom_xml(i, o, size)
         objects.append(f'<body name="object{i}" pos="{REF_X} 0 {z + REF_DZ * i:.9g}">'
                        f'<freejoint name="object{i}"/>{geom}</body>')
+    return assets, objects
+
+
+def _pusher_xml(c) -> str:
+    """The pusher body (slide joints x, y, z, the yaw hinge) and its finger, indented for the
+    worldbody of `_scene_xml`."""
+    kxy, kz, cxy, cz = _slide_gains(c)
     px, py, pz = PUSHER_HALF
-    t_ct, t_ca = _BITS["table"]
     f_ct, f_ca = _BITS["finger"]
     v_ct, v_ca = _BITS["visual"]
     ft_z = -pz
-    return f"""<mujoco model="contactjax_pusher">
-  <compiler angle="radian" autolimits="true"/>
-  <option timestep="{c.timestep}" iterations="{c.solver_iterations}"
-          ls_iterations="{c.ls_iterations}" gravity="0 0 -9.81">
-    <flag eulerdamp="disable"/>
-  </option>
-  <visual><global offwidth="640" offheight="640"/></visual>
-  <asset>
-    {' '.join(assets)}
-  </asset>
-  <worldbody>
-    <light name="sun" pos="0.3 -0.4 1.5" dir="-0.2 0.25 -1" directional="true"/>
-    <camera name="main" pos="{_fmt(cam.pos)}" xyaxes="{_fmt(look_at_xyaxes(cam.pos, cam.target))}"
-            fovy="{cam.fovy_deg}"/>
-    <geom name="table" type="plane" size="{TABLE_HALF} {TABLE_HALF} 0.01" rgba="0.8 0.8 0.8 1"
-          contype="{t_ct}" conaffinity="{t_ca}" friction="0.5 0.005 0.0001"/>
-    <body name="pusher" pos="0 0 {PUSHER_HEIGHT}" gravcomp="1">
+    return f"""<body name="pusher" pos="0 0 {PUSHER_HEIGHT}" gravcomp="1">
       <joint name="x" type="slide" axis="1 0 0" stiffness="{kxy:.9g}" damping="{cxy:.9g}"
              armature="{SLIDE_ARMATURE}"/>
       <joint name="y" type="slide" axis="0 1 0" stiffness="{kxy:.9g}" damping="{cxy:.9g}"
@@ -420,7 +415,32 @@ def _scene_xml(config, mesh_data: dict, compound: dict) -> str:
         <site name="tip" type="capsule" size="{TOUCH_RADIUS}"
               fromto="0 0 {TOUCH_LENGTH - FINGER_LENGTH} 0 0 {-FINGER_LENGTH}"/>
       </body>
-    </body>
+    </body>"""
+
+
+def _scene_xml(config, mesh_data: dict, compound: dict) -> str:
+    """The MJCF of the scene `build_scene` describes."""
+    c = config
+    cam = c.camera
+    assets, objects = _objects_xml(c, mesh_data, compound)
+    t_ct, t_ca = _BITS["table"]
+    return f"""<mujoco model="contactjax_pusher">
+  <compiler angle="radian" autolimits="true"/>
+  <option timestep="{c.timestep}" iterations="{c.solver_iterations}"
+          ls_iterations="{c.ls_iterations}" gravity="0 0 -9.81">
+    <flag eulerdamp="disable"/>
+  </option>
+  <visual><global offwidth="640" offheight="640"/></visual>
+  <asset>
+    {' '.join(assets)}
+  </asset>
+  <worldbody>
+    <light name="sun" pos="0.3 -0.4 1.5" dir="-0.2 0.25 -1" directional="true"/>
+    <camera name="main" pos="{_fmt(cam.pos)}" xyaxes="{_fmt(look_at_xyaxes(cam.pos, cam.target))}"
+            fovy="{cam.fovy_deg}"/>
+    <geom name="table" type="plane" size="{TABLE_HALF} {TABLE_HALF} 0.01" rgba="0.8 0.8 0.8 1"
+          contype="{t_ct}" conaffinity="{t_ca}" friction="0.5 0.005 0.0001"/>
+    {_pusher_xml(c)}
     {' '.join(objects)}
   </worldbody>
   <actuator>
@@ -486,6 +506,45 @@ def _geom_roles(model: mujoco.MjModel, gid, part_object: dict[int, int]
     return role, object_index
 
 
+class _Objects(NamedTuple):
+    """The objects of a compiled scene model, once placed: ids and per-object facts."""
+
+    bodies: np.ndarray        # [n_obj] int32 body ids
+    geoms: np.ndarray         # [n_obj] int32 geom ids ("obj{i}": a compound's first part)
+    joints: list[int]         # [n_obj] free joint ids
+    mesh_inertia: np.ndarray  # [n_obj, 3] inertia per unit mass of mesh objects
+    mesh_rbound: np.ndarray   # [n_obj] bounding radius of mesh objects
+    compound: dict[int, shapes.CompoundBody]
+    part_object: dict[int, int]  # {geom id: object index} of every object geom
+
+
+def _place_objects(model: mujoco.MjModel, config, mesh_data: dict,
+                   compound: dict) -> _Objects:
+    """Rests mesh objects on the table and stacks every object at qpos0 (model, in place);
+    returns the objects' ids and facts."""
+    n_obj = len(config.objects)
+    bid = lambda n: mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, n)
+    gid = lambda n: mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, n)
+    jid = lambda n: mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, n)
+    obj_bodies = np.array([bid(f"object{i}") for i in range(n_obj)], np.int32)
+    obj_geoms = np.array([gid(f"obj{i}") for i in range(n_obj)], np.int32)
+    obj_joints = [jid(f"object{i}") for i in range(n_obj)]
+
+    mesh_inertia, mesh_rbound = _rest_mesh_objects(model, mesh_data, obj_bodies, obj_geoms)
+    bodies = {i: _compound_body(model, i, config.objects[i], parts, obj_bodies[i])
+              for i, parts in compound.items()}
+    # stack objects above one another at qpos0 (a valid, non-overlapping reference pose);
+    # rollouts place them on the table
+    for i in range(n_obj):
+        model.qpos0[model.jnt_qposadr[obj_joints[i]]:model.jnt_qposadr[obj_joints[i]] + 3] = \
+            model.body_pos[obj_bodies[i]]
+    mujoco.mj_setConst(model, mujoco.MjData(model))
+    part_object = {g: i for i in range(n_obj)
+                   for g in (bodies[i].geoms if i in bodies else (int(obj_geoms[i]),))}
+    return _Objects(obj_bodies, obj_geoms, obj_joints, mesh_inertia, mesh_rbound, bodies,
+                    part_object)
+
+
 def build_scene(config, meshes: dict | None = None) -> Scene:
     """Builds and compiles the 5-DoF pusher scene of the proposal (section IV-C).
 
@@ -525,32 +584,20 @@ def build_scene(config, meshes: dict | None = None) -> Scene:
         model = mujoco.MjModel.from_xml_string(xml)
     except ValueError as e:
         raise ValueError(f"the pusher scene failed to compile in MuJoCo: {e}") from e
+    objects = _place_objects(model, config, mesh_data, compound)
+    _check_mjx(model, objects.part_object)
+    return _scene(config, model, xml, objects)
 
-    n_obj = len(config.objects)
+
+def _scene(config, model: mujoco.MjModel, xml: str, objects: _Objects) -> Scene:
+    """The Scene of a compiled, checked model: its geoms' roles and the ids and addresses."""
     bid = lambda n: mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, n)
     gid = lambda n: mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, n)
     jid = lambda n: mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, n)
     sid = lambda n: mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SENSOR, n)
-    obj_bodies = np.array([bid(f"object{i}") for i in range(n_obj)], np.int32)
-    obj_geoms = np.array([gid(f"obj{i}") for i in range(n_obj)], np.int32)
-    obj_joints = [jid(f"object{i}") for i in range(n_obj)]
-
-    mesh_inertia, mesh_rbound = _rest_mesh_objects(model, mesh_data, obj_bodies, obj_geoms)
-    bodies = {i: _compound_body(model, i, config.objects[i], parts, obj_bodies[i])
-              for i, parts in compound.items()}
-    # stack objects above one another at qpos0 (a valid, non-overlapping reference pose);
-    # rollouts place them on the table
-    for i in range(n_obj):
-        model.qpos0[model.jnt_qposadr[obj_joints[i]]:model.jnt_qposadr[obj_joints[i]] + 3] = \
-            model.body_pos[obj_bodies[i]]
-    mujoco.mj_setConst(model, mujoco.MjData(model))
-
-    part_object = {g: i for i in range(n_obj)
-                   for g in (bodies[i].geoms if i in bodies else (int(obj_geoms[i]),))}
-    _check_mjx(model, part_object)
-    role, object_index = _geom_roles(model, gid, part_object)
-    kxy = config.actuator_force / XY_REACH
-    kz = config.actuator_force / Z_REACH
+    role, object_index = _geom_roles(model, gid, objects.part_object)
+    kxy, kz, _, _ = _slide_gains(config)
+    obj_joints, bodies = objects.joints, objects.compound
     return Scene(
         model=model,
         geoms=describe_geoms(model, role, object_index),
@@ -559,8 +606,8 @@ def build_scene(config, meshes: dict | None = None) -> Scene:
         xml=xml,
         pusher_body=bid("pusher"),
         finger_body=bid("finger"),
-        object_bodies=obj_bodies,
-        object_geoms=obj_geoms,
+        object_bodies=objects.bodies,
+        object_geoms=objects.geoms,
         object_qpos_adr=np.array([model.jnt_qposadr[j] for j in obj_joints], np.int32),
         object_dof_adr=np.array([model.jnt_dofadr[j] for j in obj_joints], np.int32),
         pusher_qpos_adr=np.array([model.jnt_qposadr[jid(n)] for n in ("x", "y", "z", "yaw")],
@@ -572,9 +619,9 @@ def build_scene(config, meshes: dict | None = None) -> Scene:
         finger_site=mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SITE, "ft"),
         finger_geom=gid("finger"),
         slide_stiffness=(kxy, kxy, kz),
-        object_mesh_inertia=mesh_inertia,
-        object_mesh_rbound=mesh_rbound,
-        object_kinds=tuple("compound" if i in compound else o.kind
+        object_mesh_inertia=objects.mesh_inertia,
+        object_mesh_rbound=objects.mesh_rbound,
+        object_kinds=tuple("compound" if i in bodies else o.kind
                            for i, o in enumerate(config.objects)),
-        object_compound=tuple(bodies.get(i) for i in range(n_obj)),
+        object_compound=tuple(bodies.get(i) for i in range(len(config.objects))),
     )
