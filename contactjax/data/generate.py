@@ -117,6 +117,25 @@ def generate_dataset(config: Config, out_dir: str | Path, *, preview: bool = Fal
                         f"{type(config).__name__}")
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
+    manifest = _open_manifest(config, out_dir, resume)
+    _write_missing_shards(config, out_dir, manifest, make_record or record_chunk_jit, progress)
+    manifest.update(manifest_summary(manifest))
+    manifest["complete"] = True
+    sh.save_manifest(out_dir, manifest)
+    _warn(manifest)
+    if preview:
+        ds = sh.DiskDataset(out_dir, config, "train")
+        manifest["preview"] = write_preview(ds.read(0), out_dir, config)
+        sh.save_manifest(out_dir, manifest)
+    return manifest
+
+
+def _open_manifest(config: Config, out_dir: Path, resume: bool) -> dict[str, Any]:
+    """A new manifest, saved, holding (with `resume`) the old one's shards that verify.
+
+    Raises:
+      ManifestMismatchError: if `out_dir` holds a dataset with another configuration.
+    """
     old = sh.load_manifest(out_dir)
     if old is not None:
         sh.check_identity(old, config, out_dir / sh.MANIFEST)
@@ -127,16 +146,26 @@ def generate_dataset(config: Config, out_dir: str | Path, *, preview: bool = Fal
         manifest["fields"] = old.get("fields", {})
         manifest["created"] = old.get("created", manifest["created"])
     sh.save_manifest(out_dir, manifest)
+    return manifest
 
-    make = make_record or record_chunk_jit
-    d = config.data
+
+def _missing_shards(manifest: dict[str, Any], shard_traj: int) -> list[tuple[str, int, int]]:
+    """(split, shard index, trajectories) of every shard the manifest does not hold."""
     todo = []
-    keys = dict(zip(("train", "eval"), split_keys(jax.random.key(d.seed)), strict=True))
     for split, p in manifest["splits"].items():
         for c in range(p["n_shards"]):
             if sh.shard_name(split, c) not in manifest["shards"]:
-                n = min(d.shard_traj, p["n_traj"] - c * d.shard_traj)
+                n = min(shard_traj, p["n_traj"] - c * shard_traj)
                 todo.append((split, c, n))
+    return todo
+
+
+def _write_missing_shards(config: Config, out_dir: Path, manifest: dict[str, Any],
+                          make: Callable[..., dict[str, Any]], progress: bool) -> None:
+    """Makes and writes each missing shard, recording it in the manifest (saved) once written."""
+    d = config.data
+    keys = dict(zip(("train", "eval"), split_keys(jax.random.key(d.seed)), strict=True))
+    todo = _missing_shards(manifest, d.shard_traj)
     bar = _bar(progress, sum(n for *_, n in todo), sum(
         p["n_traj"] for p in manifest["splits"].values()) - sum(n for *_, n in todo))
     t_start = time.perf_counter()
@@ -158,16 +187,6 @@ def generate_dataset(config: Config, out_dir: str | Path, *, preview: bool = Fal
             bar.set_postfix(frames_per_s=f"{done_frames / (time.perf_counter() - t_start):.0f}")
     if bar is not None:
         bar.close()
-
-    manifest.update(manifest_summary(manifest))
-    manifest["complete"] = True
-    sh.save_manifest(out_dir, manifest)
-    _warn(manifest)
-    if preview:
-        ds = sh.DiskDataset(out_dir, config, "train")
-        manifest["preview"] = write_preview(ds.read(0), out_dir, config)
-        sh.save_manifest(out_dir, manifest)
-    return manifest
 
 
 def _bar(progress: bool, total: int, initial: int):
