@@ -18,14 +18,16 @@ only where there is truth.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 import time
 from collections.abc import Callable, Iterable
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
+import mujoco
 import numpy as np
 
 from contactjax._args import UsageError
@@ -151,6 +153,25 @@ def _write(out_dir: Path, manifest: dict[str, Any], jobs: Iterable[tuple[str, in
     return manifest
 
 
+class _Labelling(NamedTuple):
+    """What labels a shard: the labeller and its rig, the joints' qpos and dof addresses, and
+    the finger's mass (for the contact rule)."""
+
+    lab: Labeler
+    rig: ManipulatorRig
+    adr: np.ndarray
+    dof: np.ndarray
+    mass: float
+
+
+def _labelling(scene, rscene, prescan, pcfg: PerceptionConfig, frame_dt: float) -> _Labelling:
+    """The `_Labelling` of a scene, its RenderScene and a pre-scan."""
+    rig = make_rig(scene, rscene)
+    lab = make_labeler(rig, prescan, pcfg, frame_dt)
+    adr, dof = joint_addresses(scene)
+    return _Labelling(lab, rig, adr, dof, float(scene.model.body_mass[scene.finger_body]))
+
+
 # ---------------------------------------------------------------------------- simulated datasets
 
 
@@ -193,16 +214,7 @@ def relabel_dataset(src_dir: str | Path, out_dir: str | Path, pcfg: PerceptionCo
       UsageError: out_dir is src_dir, or the source has more than one object.
     """
     src_dir, out_dir = Path(src_dir), Path(out_dir)
-    if src_dir.resolve() == out_dir.resolve():
-        raise UsageError(f"--out: must differ from the source dataset {str(src_dir)!r}")
-    src = sh.load_manifest(src_dir)
-    if src is None:
-        raise FileNotFoundError(f"{src_dir / sh.MANIFEST}: no dataset manifest here")
-    config = from_dict(Config, src["config"])
-    sh.check_identity(src, config, src_dir / sh.MANIFEST)
-    if len(config.sim.objects) != 1:
-        raise UsageError(f"{src_dir}: perception labels track one object; this dataset's "
-                         f"scene has {len(config.sim.objects)}")
+    src, config = _source(src_dir, out_dir)
     if not resume and (out_dir / sh.MANIFEST).exists():
         (out_dir / sh.MANIFEST).unlink()
     settings = {"perception": to_dict(pcfg), "noise": to_dict(noise), "seed": seed}
@@ -214,26 +226,43 @@ def relabel_dataset(src_dir: str | Path, out_dir: str | Path, pcfg: PerceptionCo
     key = jax.random.key(seed)
     prescan = simulated_prescan(jax.random.fold_in(key, 0), rscene, scene.model, noise,
                                 pcfg.prescan_frames)
-    rig = make_rig(scene, rscene)
-    lab = make_labeler(rig, prescan, pcfg, config.sim.frame_dt)
-    adr, dof = joint_addresses(scene)
-    mass = float(scene.model.body_mass[scene.finger_body])
+    lb = _labelling(scene, rscene, prescan, pcfg, config.sim.frame_dt)
     entries = sorted(src["shards"].values(), key=lambda e: (e["split"], e["index"]))
+    # shard k's noise key is fold_in(key, 1 + k), made only when the shard is (re)made
+    jobs = [(e["split"], e["index"], e["traj_start"],
+             functools.partial(_relabel_shard, src_dir, e, key, k, noise, rscene.camera.fy, lb))
+            for k, e in enumerate(entries)]
+    return _write(out_dir, manifest, jobs, progress)
 
-    def job(e: dict[str, Any], k: int):
-        def make():
-            rec = sh.read_shard(src_dir / e["file"], e)
-            depth = noisy_depths(jax.random.fold_in(key, 1 + k), noise, rec["depth"],
-                                 rscene.camera.fy)
-            joints, vel = rec["qpos"][..., adr], rec["qvel"][..., dof]
-            pl = label_trajectories(lab, depth, joints, vel)
-            out = dict(rec)
-            out.update(_label_fields(pl), depth=np.asarray(depth),
-                       contact=_contact(lab, pl, rig, rec["ft"], joints, vel, rec["ctrl"], mass))
-            return out, _icp_stats(pl)
-        return e["split"], e["index"], e["traj_start"], make
 
-    return _write(out_dir, manifest, [job(e, k) for k, e in enumerate(entries)], progress)
+def _source(src_dir: Path, out_dir: Path) -> tuple[dict[str, Any], Config]:
+    """(manifest, Config) of the dataset to relabel, checked (see `relabel_dataset`)."""
+    if src_dir.resolve() == out_dir.resolve():
+        raise UsageError(f"--out: must differ from the source dataset {str(src_dir)!r}")
+    src = sh.load_manifest(src_dir)
+    if src is None:
+        raise FileNotFoundError(f"{src_dir / sh.MANIFEST}: no dataset manifest here")
+    config = from_dict(Config, src["config"])
+    sh.check_identity(src, config, src_dir / sh.MANIFEST)
+    if len(config.sim.objects) != 1:
+        raise UsageError(f"{src_dir}: perception labels track one object; this dataset's "
+                         f"scene has {len(config.sim.objects)}")
+    return src, config
+
+
+def _relabel_shard(src_dir: Path, e: dict[str, Any], key: jax.Array, k: int,
+                   noise: DepthNoiseConfig, fy: float, lb: _Labelling
+                   ) -> tuple[dict[str, Any], dict[str, Any]]:
+    """(record, ICP stats) of source shard `e`, the k-th: noisy depth, perceived labels."""
+    rec = sh.read_shard(src_dir / e["file"], e)
+    depth = noisy_depths(jax.random.fold_in(key, 1 + k), noise, rec["depth"], fy)
+    joints, vel = rec["qpos"][..., lb.adr], rec["qvel"][..., lb.dof]
+    pl = label_trajectories(lb.lab, depth, joints, vel)
+    out = dict(rec)
+    out.update(_label_fields(pl), depth=np.asarray(depth),
+               contact=_contact(lb.lab, pl, lb.rig, rec["ft"], joints, vel, rec["ctrl"],
+                                lb.mass))
+    return out, _icp_stats(pl)
 
 
 # ---------------------------------------------------------------------------- recordings
@@ -325,11 +354,7 @@ def label_recording(rec_dir: str | Path, out_dir: str | Path, pcfg: PerceptionCo
     digest = recording_digest(rec)
     scene, rscene = _scene(config, rec.camera)
     prescan = prescan_from_depths(rec.camera, prescan_depths)
-    rig = make_rig(scene, rscene)
-    lab = make_labeler(rig, prescan, pcfg, rec.frame_dt)
-    adr, dof = joint_addresses(scene)
-    m = scene.model
-    mass = float(m.body_mass[scene.finger_body])
+    lb = _labelling(scene, rscene, prescan, pcfg, rec.frame_dt)
     camera = camera_to_dict(rec.camera)
     settings = {"perception": to_dict(pcfg),
                 "camera": {k: camera[k] for k in ("rot", "trans", "fx", "fy", "cx", "cy")}}
@@ -342,30 +367,32 @@ def label_recording(rec_dir: str | Path, out_dir: str | Path, pcfg: PerceptionCo
                       {"dt": rec.frame_dt, "splits": splits, "camera": camera,
                        "contact_truth": sh.TRUTH_ABSENT})
     config.save(out_dir / CONFIG)
-
-    def job(split: str, index: int, episodes: list[int]):
-        def make():
-            eps = [rec.episode(i) for i in episodes]
-            stack = lambda k: np.stack([e[k] for e in eps])  # noqa: E731
-            pl = label_trajectories(lab, stack("depth"), stack("joints"), stack("joint_vel"))
-            c = _contact(lab, pl, rig, stack("ft"), stack("joints"), stack("joint_vel"),
-                         stack("ctrl"), mass)
-            recd = {k: np.stack([v[k] for v in (
-                _episode_record(e, m.nq, m.nv, m.nbody, adr, dof, rec.frame_dt)
-                for e in eps)]) for k in ("rgb", "depth", "ctrl", "ft", "time", "qpos", "qvel",
-                                          "xpos", "xquat")}
-            recd.update(_label_fields(pl), contact=c,
-                        contact_true=np.full(c.shape, sh.CONTACT_UNKNOWN, np.uint8),
-                        status=np.zeros(len(eps), np.int32))
-            return recd, _icp_stats(pl)
-        return split, index, index * shard_traj, make
-
     jobs = []
     for split, lo, count in (("train", 0, n - n_eval), ("eval", n - n_eval, n_eval)):
         for c in range(math.ceil(count / shard_traj)):
             idx = list(range(lo + c * shard_traj, lo + min((c + 1) * shard_traj, count)))
-            jobs.append(job(split, c, idx))
+            jobs.append((split, c, c * shard_traj,
+                         functools.partial(_recording_shard, rec, idx, lb, scene.model)))
     return _write(out_dir, manifest, jobs, progress)
+
+
+def _recording_shard(rec: Recording, episodes: list[int], lb: _Labelling,
+                     m: mujoco.MjModel) -> tuple[dict[str, Any], dict[str, Any]]:
+    """(record, ICP stats) of a shard of a recording's episodes: perceived labels, contact
+    unknown, the simulator's fields NaN where a recording has no value."""
+    eps = [rec.episode(i) for i in episodes]
+    stack = lambda k: np.stack([e[k] for e in eps])  # noqa: E731
+    pl = label_trajectories(lb.lab, stack("depth"), stack("joints"), stack("joint_vel"))
+    c = _contact(lb.lab, pl, lb.rig, stack("ft"), stack("joints"), stack("joint_vel"),
+                 stack("ctrl"), lb.mass)
+    recd = {k: np.stack([v[k] for v in (
+        _episode_record(e, m.nq, m.nv, m.nbody, lb.adr, lb.dof, rec.frame_dt)
+        for e in eps)]) for k in ("rgb", "depth", "ctrl", "ft", "time", "qpos", "qvel",
+                                  "xpos", "xquat")}
+    recd.update(_label_fields(pl), contact=c,
+                contact_true=np.full(c.shape, sh.CONTACT_UNKNOWN, np.uint8),
+                status=np.zeros(len(eps), np.int32))
+    return recd, _icp_stats(pl)
 
 
 __all__ = ["label_recording", "recording_config", "relabel_dataset",
