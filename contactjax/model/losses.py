@@ -182,21 +182,7 @@ def loss_terms(params: PyTree, spec: ModelSpec, batch: Batch, *,
       ValueError: batch shapes inconsistent with the spec (checked at trace time).
     """
     cfg = spec.model
-    B, n_frames = batch.frames.shape[:2]
-    n_times = batch.mask_m.shape[1]
-    H = n_times - 1
-    if batch.frames.shape[2:] != (spec.height, spec.width, spec.n_channels):
-        raise ValueError(f"batch.frames has shape {batch.frames.shape}; expected "
-                         f"[B, K+H, {spec.height}, {spec.width}, {spec.n_channels}]")
-    if H < 1 or n_frames != spec.K + H:
-        raise ValueError(f"batch.frames has {n_frames} frames and the labels {n_times} times; "
-                         f"expected K + H = {spec.K} + {H} frames and H >= 1")
-    if batch.u.ndim != 3 or batch.u.shape[0] != B or batch.u.shape[1] % H \
-            or batch.u.shape[2] != spec.control_dim:
-        raise ValueError(f"batch.u has shape {batch.u.shape}; expected [B={B}, H*S (a multiple "
-                         f"of H={H}), {spec.control_dim}]")
-    S = batch.u.shape[1] // H
-
+    H, S = _window_sizes(spec, batch)
     x = model.encode_times(params, spec, batch.frames)  # [B, H+1, 2d]
     terms = _reconstruction_terms(params, spec, batch, x, cfg.recon_every)
     x_c = jax.lax.stop_gradient(x) if cfg.contact_grad == "stop" else x
@@ -218,6 +204,28 @@ def loss_terms(params: PyTree, spec: ModelSpec, batch: Batch, *,
         terms["contact_acc"] = jnp.mean(((c_logits > 0) == (batch.contact > 0.5))
                                         .astype(jnp.float32))
     return terms
+
+
+def _window_sizes(spec: ModelSpec, batch: Batch) -> tuple[int, int]:
+    """(H, S): the batch's window intervals and frames per interval, checked against the spec.
+
+    Raises:
+      ValueError: batch shapes inconsistent with the spec.
+    """
+    B, n_frames = batch.frames.shape[:2]
+    n_times = batch.mask_m.shape[1]
+    H = n_times - 1
+    if batch.frames.shape[2:] != (spec.height, spec.width, spec.n_channels):
+        raise ValueError(f"batch.frames has shape {batch.frames.shape}; expected "
+                         f"[B, K+H, {spec.height}, {spec.width}, {spec.n_channels}]")
+    if H < 1 or n_frames != spec.K + H:
+        raise ValueError(f"batch.frames has {n_frames} frames and the labels {n_times} times; "
+                         f"expected K + H = {spec.K} + {H} frames and H >= 1")
+    if batch.u.ndim != 3 or batch.u.shape[0] != B or batch.u.shape[1] % H \
+            or batch.u.shape[2] != spec.control_dim:
+        raise ValueError(f"batch.u has shape {batch.u.shape}; expected [B={B}, H*S (a multiple "
+                         f"of H={H}), {spec.control_dim}]")
+    return H, batch.u.shape[1] // H
 
 
 def _reconstruction_terms(params: PyTree, spec: ModelSpec, batch: Batch, x: Array,
