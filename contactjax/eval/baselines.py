@@ -225,32 +225,56 @@ def fit_dmdc(x: Any, u: Any, *, stride: int = 1, dt: float = 1.0, rank: int | No
     return LatentBaseline(params=_f32(params), kind="dmdc", dim=d, stride=stride, dt=float(dt))
 
 
-def fit_edmdc(x: Any, u: Any, *, stride: int = 1, dt: float = 1.0, dictionary: str = "poly",
-              degree: int = 2, n_centers: int = 64, rbf_width: float | None = None,
-              ridge: float = 1e-6, max_samples: int = 20000, seed: int = 0) -> LatentBaseline:
-    """Fits eDMDc, the linear predictor psi(x_{k+1}) = A psi(x_k) + B u_k (Korda & Mezic 2018).
+@dataclass(frozen=True)
+class EdmdcOptions:
+    """eDMDc's settings (`fit_edmdc`).
 
-    Args:
-      x, u, stride, dt: as in `fit_dmdc`.
-      dictionary: "poly" (monomials of the standardised state up to `degree`) or "rbf"
+    Fields:
+      dictionary: "poly" (monomials of the standardised state up to `degree`, 2 to 4) or "rbf"
         (`n_centers` Gaussians at k-means centres of the standardised training latents, width
         `rbf_width`, default the median distance between centres).
       ridge: relative Tikhonov regularisation of the lifted regression.
       max_samples: snapshot pairs used at most (a deterministic subsample, `seed`).
 
+    Raises:
+      ValueError: an unknown dictionary, degree outside [2, 4] (poly) or n_centers < 1 (rbf).
+    """
+
+    dictionary: str = "poly"
+    degree: int = 2
+    n_centers: int = 64
+    rbf_width: float | None = None
+    ridge: float = 1e-6
+    max_samples: int = 20000
+    seed: int = 0
+
+    def __post_init__(self):
+        if self.dictionary not in ("poly", "rbf"):
+            raise ValueError(f"dictionary: expected 'poly' or 'rbf', got {self.dictionary!r}")
+        if self.dictionary == "poly" and not (isinstance(self.degree, int)
+                                              and 2 <= self.degree <= 4):
+            raise ValueError(f"degree: expected an int in [2, 4], got {self.degree!r}")
+        if self.dictionary == "rbf" and not (isinstance(self.n_centers, int)
+                                             and self.n_centers >= 1):
+            raise ValueError(f"n_centers: expected a positive int, got {self.n_centers!r}")
+
+
+def fit_edmdc(x: Any, u: Any, *, stride: int = 1, dt: float = 1.0,
+              options: EdmdcOptions = EdmdcOptions()) -> LatentBaseline:
+    """Fits eDMDc, the linear predictor psi(x_{k+1}) = A psi(x_k) + B u_k (Korda & Mezic 2018).
+
+    Args:
+      x, u, stride, dt: as in `fit_dmdc`.
+      options: the dictionary, the regression's ridge and the subsample (EdmdcOptions).
+
     Returns:
       LatentBaseline(kind="edmdc").
 
     Raises:
-      ValueError: on bad shapes, an unknown dictionary, degree < 2 or n_centers < 1.
+      ValueError: on bad shapes.
     """
     x, u = _check_traj(x, u, stride)
-    if dictionary not in ("poly", "rbf"):
-        raise ValueError(f"dictionary: expected 'poly' or 'rbf', got {dictionary!r}")
-    if dictionary == "poly" and not (isinstance(degree, int) and 2 <= degree <= 4):
-        raise ValueError(f"degree: expected an int in [2, 4], got {degree!r}")
-    if dictionary == "rbf" and not (isinstance(n_centers, int) and n_centers >= 1):
-        raise ValueError(f"n_centers: expected a positive int, got {n_centers!r}")
+    o = options
     n, h1, d = x.shape
     ub = control_blocks(u, stride)
     m = ub.shape[-1]
@@ -258,30 +282,33 @@ def fit_edmdc(x: Any, u: Any, *, stride: int = 1, dt: float = 1.0, dictionary: s
     xs = (x - mu) / sd
     xk, y = xs[:, :-1].reshape(-1, d), xs[:, 1:].reshape(-1, d)
     uk = ub.reshape(-1, m)
-    rng = np.random.default_rng(seed)
-    if xk.shape[0] > max_samples:
-        sel = np.sort(rng.choice(xk.shape[0], max_samples, replace=False))
+    rng = np.random.default_rng(o.seed)
+    if xk.shape[0] > o.max_samples:
+        sel = np.sort(rng.choice(xk.shape[0], o.max_samples, replace=False))
         xk, y, uk = xk[sel], y[sel], uk[sel]
     params: dict[str, Any] = {"mu_x": mu, "sd_x": sd}
     width = 1.0
-    if dictionary == "rbf":
-        pts = xs.reshape(-1, d)
-        pts = pts[rng.choice(pts.shape[0], min(pts.shape[0], 5000), replace=False)]
-        params["centers"] = _kmeans(pts, min(n_centers, pts.shape[0]), seed)
-        if rbf_width is None:
-            c = params["centers"]
-            dist = np.sqrt(((c[:, None] - c[None]) ** 2).sum(-1))
-            off = dist[~np.eye(len(c), dtype=bool)]
-            width = float(np.median(off)) if off.size else 1.0
-        else:
-            width = float(rbf_width)
-    zk = _edmd_lift(xk, params, dictionary, degree, width, np)
-    zk1 = _edmd_lift(y, params, dictionary, degree, width, np)
-    g = _ridge_lstsq(np.concatenate([zk, uk], axis=1), zk1, ridge)
+    if o.dictionary == "rbf":
+        params["centers"], width = _rbf_dictionary(xs.reshape(-1, d), o, rng)
+    zk = _edmd_lift(xk, params, o.dictionary, o.degree, width, np)
+    zk1 = _edmd_lift(y, params, o.dictionary, o.degree, width, np)
+    g = _ridge_lstsq(np.concatenate([zk, uk], axis=1), zk1, o.ridge)
     lifted = zk.shape[1]
     params["A"], params["B"] = g[:lifted].T, g[lifted:].T
     return LatentBaseline(params=_f32(params), kind="edmdc", dim=d, stride=stride, dt=float(dt),
-                          dictionary=dictionary, degree=degree, rbf_width=width)
+                          dictionary=o.dictionary, degree=o.degree, rbf_width=width)
+
+
+def _rbf_dictionary(pts: NPArray, o: EdmdcOptions,
+                    rng: np.random.Generator) -> tuple[NPArray, float]:
+    """(centres [R, D], width) of the Gaussians, from at most 5000 of the standardised points."""
+    pts = pts[rng.choice(pts.shape[0], min(pts.shape[0], 5000), replace=False)]
+    centers = _kmeans(pts, min(o.n_centers, pts.shape[0]), o.seed)
+    if o.rbf_width is not None:
+        return centers, float(o.rbf_width)
+    dist = np.sqrt(((centers[:, None] - centers[None]) ** 2).sum(-1))
+    off = dist[~np.eye(len(centers), dtype=bool)]
+    return centers, float(np.median(off)) if off.size else 1.0
 
 
 def stlsq(theta: NPArray, dxdt: NPArray, threshold: float, ridge: float = 0.0,
@@ -364,9 +391,37 @@ def fit_sindyc_from_derivatives(x: Any, u: Any, dxdt: Any, *, degree: int = 2,
     return {"xi": xi, "mu": mu, "sd": sd}
 
 
-def fit_sindyc(x: Any, u: Any, *, stride: int = 1, dt: float = 1.0, degree: int = 2,
-               threshold: float = 0.05, ridge: float = 1e-6, time: str = "continuous",
-               substeps: int = 2, max_samples: int = 20000, seed: int = 0) -> LatentBaseline:
+@dataclass(frozen=True)
+class SindycOptions:
+    """SINDYc's settings (`fit_sindyc`).
+
+    Fields:
+      degree, threshold, ridge: the library degree and STLSQ settings; the threshold applies to
+        coefficients of the standardised library fitted to targets divided by their std.
+      time: "continuous" or "discrete". substeps: RK4 steps per frame interval in the rollout.
+      max_samples, seed: a deterministic subsample of the samples.
+
+    Raises:
+      ValueError: an unknown `time` or substeps < 1.
+    """
+
+    degree: int = 2
+    threshold: float = 0.05
+    ridge: float = 1e-6
+    time: str = "continuous"
+    substeps: int = 2
+    max_samples: int = 20000
+    seed: int = 0
+
+    def __post_init__(self):
+        if self.time not in ("continuous", "discrete"):
+            raise ValueError(f"time: expected 'continuous' or 'discrete', got {self.time!r}")
+        if not (isinstance(self.substeps, int) and self.substeps >= 1):
+            raise ValueError(f"substeps: expected a positive int, got {self.substeps!r}")
+
+
+def fit_sindyc(x: Any, u: Any, *, stride: int = 1, dt: float = 1.0,
+               options: SindycOptions = SindycOptions()) -> LatentBaseline:
     """Fits SINDYc to latent trajectories at the window times.
 
     Continuous time: targets are the midpoint finite differences (x_{k+1} - x_k) / (S dt), paired
@@ -375,22 +430,35 @@ def fit_sindyc(x: Any, u: Any, *, stride: int = 1, dt: float = 1.0, degree: int 
 
     Args:
       x, u, stride, dt: as in `fit_dmdc`.
-      degree, threshold, ridge: the library degree and STLSQ settings; the threshold applies to
-        coefficients of the standardised library fitted to targets divided by their std.
-      time: "continuous" or "discrete". substeps: RK4 steps per frame interval in the rollout.
-      max_samples, seed: a deterministic subsample of the samples.
+      options: the library, STLSQ, time and subsample settings (SindycOptions).
 
     Returns:
       LatentBaseline(kind="sindyc").
 
     Raises:
-      ValueError: on bad shapes, an unknown `time` or substeps < 1.
+      ValueError: on bad shapes.
     """
     x, u = _check_traj(x, u, stride)
-    if time not in ("continuous", "discrete"):
-        raise ValueError(f"time: expected 'continuous' or 'discrete', got {time!r}")
-    if not (isinstance(substeps, int) and substeps >= 1):
-        raise ValueError(f"substeps: expected a positive int, got {substeps!r}")
+    o = options
+    d = x.shape[-1]
+    xs, us, ys = _sindy_samples(x, u, stride, dt, o.time)
+    if xs.shape[0] > o.max_samples:
+        sel = np.sort(np.random.default_rng(o.seed).choice(xs.shape[0], o.max_samples,
+                                                           replace=False))
+        xs, us, ys = xs[sel], us[sel], ys[sel]
+    # targets per dimension in units of their standard deviation, so that `threshold` means the
+    # same for every latent dimension and every encoder scale
+    sd_y = np.where(ys.std(axis=0) > 1e-12, ys.std(axis=0), 1.0)
+    params = fit_sindyc_from_derivatives(xs, us, ys / sd_y, degree=o.degree,
+                                         threshold=o.threshold, ridge=o.ridge)
+    params["xi"] = params["xi"] * sd_y
+    return LatentBaseline(params=_f32(params), kind="sindyc", dim=d, stride=stride, dt=float(dt),
+                          degree=o.degree, time=o.time, substeps=o.substeps)
+
+
+def _sindy_samples(x: NPArray, u: NPArray, stride: int, dt: float,
+                   time: str) -> tuple[NPArray, NPArray, NPArray]:
+    """(states, controls, targets) of SINDYc's regression, one row per window interval."""
     n, h1, d = x.shape
     ub = control_blocks(u, stride)
     m = u.shape[-1]
@@ -405,17 +473,7 @@ def fit_sindyc(x: Any, u: Any, *, stride: int = 1, dt: float = 1.0, degree: int 
     else:
         xs, us = x[:, :-1].reshape(-1, d), ub.reshape(-1, ub.shape[-1])
         ys = (x[:, 1:] - x[:, :-1]).reshape(-1, d)
-    if xs.shape[0] > max_samples:
-        sel = np.sort(np.random.default_rng(seed).choice(xs.shape[0], max_samples, replace=False))
-        xs, us, ys = xs[sel], us[sel], ys[sel]
-    # targets per dimension in units of their standard deviation, so that `threshold` means the
-    # same for every latent dimension and every encoder scale
-    sd_y = np.where(ys.std(axis=0) > 1e-12, ys.std(axis=0), 1.0)
-    params = fit_sindyc_from_derivatives(xs, us, ys / sd_y, degree=degree, threshold=threshold,
-                                         ridge=ridge)
-    params["xi"] = params["xi"] * sd_y
-    return LatentBaseline(params=_f32(params), kind="sindyc", dim=d, stride=stride, dt=float(dt),
-                          degree=degree, time=time, substeps=substeps)
+    return xs, us, ys
 
 
 SINDY_THRESHOLDS = (0.02, 0.05, 0.1, 0.2, 0.5)
@@ -424,7 +482,8 @@ SINDY_THRESHOLDS = (0.02, 0.05, 0.1, 0.2, 0.5)
 def select_sindyc(x: Any, u: Any, *, stride: int = 1, dt: float = 1.0,
                   degrees: tuple[int, ...] = (2, 1),
                   thresholds: tuple[float, ...] = SINDY_THRESHOLDS, val_fraction: float = 0.2,
-                  seed: int = 0, **options: Any) -> tuple[LatentBaseline, dict[str, Any]]:
+                  seed: int = 0, options: SindycOptions = SindycOptions()
+                  ) -> tuple[LatentBaseline, dict[str, Any]]:
     """SINDYc with its library degree and STLSQ threshold picked by held-out rollouts.
 
     In a learned latent space of tens of dimensions a degree-2 library has hundreds of terms,
@@ -439,7 +498,8 @@ def select_sindyc(x: Any, u: Any, *, stride: int = 1, dt: float = 1.0,
     Args:
       x, u, stride, dt: as in `fit_sindyc` ([N, H+1, D] latents, [N, H*S, m] controls).
       degrees, thresholds: the settings tried. val_fraction: share of windows held out
-        (at least one). seed: the split. options: passed to `fit_sindyc`.
+        (at least one). seed: the split. options: `fit_sindyc`'s other settings (its degree
+        and threshold are the grid's).
 
     Returns:
       (model, info): info = {"degree", "threshold", "val_error" (None if not finite),
@@ -464,8 +524,8 @@ def select_sindyc(x: Any, u: Any, *, stride: int = 1, dt: float = 1.0,
     tried = []
     for deg in degrees:
         for thr in thresholds:
-            mdl = fit_sindyc(x[fit], u[fit], stride=stride, dt=dt, degree=deg, threshold=thr,
-                             **options)
+            mdl = fit_sindyc(x[fit], u[fit], stride=stride, dt=dt,
+                             options=dataclasses.replace(options, degree=deg, threshold=thr))
             xh = np.asarray(jit_rollout_baseline(mdl, x0, uv), np.float64)
             ok = np.all(np.isfinite(xh), axis=(1, 2))
             err = float(np.mean(np.sum((xh - x[val]) ** 2, axis=-1))) if ok.all() else None
@@ -473,7 +533,8 @@ def select_sindyc(x: Any, u: Any, *, stride: int = 1, dt: float = 1.0,
     finite = [t for t in tried if t[2] is not None]
     best = (min(finite, key=lambda t: t[2]) if finite
             else max(tried, key=lambda t: t[3]))  # first of the ties: grid order
-    model = fit_sindyc(x, u, stride=stride, dt=dt, degree=best[0], threshold=best[1], **options)
+    model = fit_sindyc(x, u, stride=stride, dt=dt,
+                       options=dataclasses.replace(options, degree=best[0], threshold=best[1]))
     info = {"degree": best[0], "threshold": best[1], "val_error": best[2],
             "finite_fraction": best[3], "tried": tried}
     return model, info
@@ -487,7 +548,8 @@ def fit_hold(x: Any, u: Any, *, stride: int = 1, dt: float = 1.0) -> LatentBasel
 
 def fit_baseline(kind: str, x: Any, u: Any, *, stride: int, dt: float,
                  **options: Any) -> LatentBaseline:
-    """Fits the baseline named `kind` (one of KINDS); options go to its fitter."""
+    """Fits the baseline named `kind` (one of KINDS); options go to its fitter (eDMDc and
+    SINDYc take `options=EdmdcOptions(...)` / `SindycOptions(...)`)."""
     fitters = {"hold": fit_hold, "dmdc": fit_dmdc, "edmdc": fit_edmdc, "sindyc": fit_sindyc}
     if kind not in fitters:
         raise ValueError(f"kind: expected one of {KINDS}, got {kind!r}")
@@ -523,61 +585,79 @@ def rollout_baseline(model: LatentBaseline, x0: Array, u: Array) -> Array:
     """
     s = model.stride
     h = u.shape[1] // s
-    p = model.params
     if model.kind == "hold":
         xs = jnp.broadcast_to(x0, (h,) + x0.shape)
     elif model.kind == "dmdc":
-        ub = control_blocks(u, s)
-
-        def step(xk, uk):
-            xn = xk @ p["A"].T + uk @ p["B"].T + p["b"]
-            return xn, xn
-
-        _, xs = jax.lax.scan(step, x0, jnp.swapaxes(ub, 0, 1))
+        xs = _dmdc_states(model, x0, control_blocks(u, s))
     elif model.kind == "edmdc":
-        ub = control_blocks(u, s)
-        z0 = _edmd_lift((x0 - p["mu_x"]) / p["sd_x"], p, model.dictionary, model.degree,
-                        model.rbf_width)
-
-        def step(z, uk):
-            zn = z @ p["A"].T + uk @ p["B"].T
-            return zn, zn[:, :model.dim] * p["sd_x"] + p["mu_x"]
-
-        _, xs = jax.lax.scan(step, z0, jnp.swapaxes(ub, 0, 1))
+        xs = _edmdc_states(model, x0, control_blocks(u, s))
     elif model.kind == "sindyc" and model.time == "discrete":
-        ub = control_blocks(u, s)
-
-        def step(xk, uk):
-            xn = xk + sindy_rhs(model, xk, uk)
-            return xn, xn
-
-        _, xs = jax.lax.scan(step, x0, jnp.swapaxes(ub, 0, 1))
+        xs = _sindyc_discrete_states(model, x0, control_blocks(u, s))
     elif model.kind == "sindyc":
-        hstep = model.dt / model.substeps
-
-        def frame(xk, uj):
-            def rk4(y, _):
-                k1 = sindy_rhs(model, y, uj)
-                k2 = sindy_rhs(model, y + 0.5 * hstep * k1, uj)
-                k3 = sindy_rhs(model, y + 0.5 * hstep * k2, uj)
-                k4 = sindy_rhs(model, y + hstep * k3, uj)
-                return y + hstep / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4), None
-
-            y, _ = jax.lax.scan(rk4, xk, None, length=model.substeps)
-            return y, y
-
-        _, xf = jax.lax.scan(frame, x0, jnp.swapaxes(u, 0, 1))  # [H*S, B, D]
-        xs = xf[s - 1::s]
+        xs = _sindyc_rk4_states(model, x0, u)[s - 1::s]
     else:
         raise ValueError(f"model.kind: expected one of {KINDS}, got {model.kind!r}")
     return jnp.concatenate([x0[:, None], jnp.swapaxes(xs, 0, 1)[:, :h]], axis=1)
+
+
+def _dmdc_states(model: LatentBaseline, x0: Array, ub: Array) -> Array:
+    """[H, B, D] states at t_1..t_H under the control blocks ub [B, H, S*m]."""
+    p = model.params
+
+    def step(xk, uk):
+        xn = xk @ p["A"].T + uk @ p["B"].T + p["b"]
+        return xn, xn
+
+    return jax.lax.scan(step, x0, jnp.swapaxes(ub, 0, 1))[1]
+
+
+def _edmdc_states(model: LatentBaseline, x0: Array, ub: Array) -> Array:
+    """[H, B, D] states at t_1..t_H: the lifted state stepped, read out by its first D."""
+    p = model.params
+    z0 = _edmd_lift((x0 - p["mu_x"]) / p["sd_x"], p, model.dictionary, model.degree,
+                    model.rbf_width)
+
+    def step(z, uk):
+        zn = z @ p["A"].T + uk @ p["B"].T
+        return zn, zn[:, :model.dim] * p["sd_x"] + p["mu_x"]
+
+    return jax.lax.scan(step, z0, jnp.swapaxes(ub, 0, 1))[1]
+
+
+def _sindyc_discrete_states(model: LatentBaseline, x0: Array, ub: Array) -> Array:
+    """[H, B, D] states at t_1..t_H of x_{k+1} = x_k + Theta(x_k, u_k) Xi."""
+
+    def step(xk, uk):
+        xn = xk + sindy_rhs(model, xk, uk)
+        return xn, xn
+
+    return jax.lax.scan(step, x0, jnp.swapaxes(ub, 0, 1))[1]
+
+
+def _sindyc_rk4_states(model: LatentBaseline, x0: Array, u: Array) -> Array:
+    """[H*S, B, D] states at every frame: `substeps` RK4 steps per frame, its control held."""
+    hstep = model.dt / model.substeps
+
+    def frame(xk, uj):
+        def rk4(y, _):
+            k1 = sindy_rhs(model, y, uj)
+            k2 = sindy_rhs(model, y + 0.5 * hstep * k1, uj)
+            k3 = sindy_rhs(model, y + 0.5 * hstep * k2, uj)
+            k4 = sindy_rhs(model, y + hstep * k3, uj)
+            return y + hstep / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4), None
+
+        y, _ = jax.lax.scan(rk4, xk, None, length=model.substeps)
+        return y, y
+
+    return jax.lax.scan(frame, x0, jnp.swapaxes(u, 0, 1))[1]
 
 
 # one jitted wrapper (one compile cache) for the evaluation and `select_sindyc`
 jit_rollout_baseline = jax.jit(rollout_baseline)
 
 __all__ = [
-    "KINDS", "LatentBaseline", "SINDY_THRESHOLDS", "control_blocks", "fit_baseline",
+    "KINDS", "EdmdcOptions", "LatentBaseline", "SINDY_THRESHOLDS", "SindycOptions",
+    "control_blocks", "fit_baseline",
     "fit_dmdc", "fit_edmdc", "fit_hold", "fit_sindyc", "fit_sindyc_from_derivatives",
     "jit_rollout_baseline", "monomial_index",
     "poly_features", "rollout_baseline", "select_sindyc", "sindy_rhs", "stlsq",

@@ -56,7 +56,8 @@ def fit_in_latent_space(run: LoadedRun, ws: WindowSet | None, ecfg: EvalConfig) 
             notes[k] = {"sindy_degree": float(info["degree"]),
                         "sindy_threshold": float(info["threshold"])}
         else:
-            options = {"dictionary": ecfg.edmd_dictionary} if k == "edmdc" else {}
+            options = ({"options": bl.EdmdcOptions(dictionary=ecfg.edmd_dictionary)}
+                       if k == "edmdc" else {})
             fitted[k] = bl.fit_baseline(k, x, u, stride=cfg.data.stride, dt=cfg.sim.frame_dt,
                                         **options)
     return LatentFit(probe, fitted, notes)

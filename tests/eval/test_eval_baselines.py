@@ -67,14 +67,14 @@ def test_edmdc_is_exact_on_a_koopman_invariant_system():
         x1, x2 = x[:, k, 0], x[:, k, 1]
         x[:, k + 1, 0] = 0.9 * x1
         x[:, k + 1, 1] = 0.5 * x2 + 0.4 * x1**2 + 0.2 * u[:, k, 0]
-    mdl = BL.fit_edmdc(x, u, dictionary="poly", degree=2, ridge=0.0)
+    mdl = BL.fit_edmdc(x, u, options=BL.EdmdcOptions(dictionary="poly", degree=2, ridge=0.0))
     xh = rollout(mdl, jnp.asarray(x[:, 0], jnp.float32), jnp.asarray(u, jnp.float32))
     np.testing.assert_allclose(xh, x, atol=1e-4)
     # DMDc, linear in x, cannot represent the x1^2 term
     lin = BL.fit_dmdc(x, u)
     xl = rollout(lin, jnp.asarray(x[:, 0], jnp.float32), jnp.asarray(u, jnp.float32))
     assert np.abs(np.asarray(xl) - x).max() > 1e-2
-    rbf = BL.fit_edmdc(x, u, dictionary="rbf", n_centers=8)
+    rbf = BL.fit_edmdc(x, u, options=BL.EdmdcOptions(dictionary="rbf", n_centers=8))
     xr = rollout(rbf, jnp.asarray(x[:, 0], jnp.float32), jnp.asarray(u, jnp.float32))
     assert xr.shape == x.shape and np.all(np.isfinite(np.asarray(xr)))
 
@@ -114,7 +114,8 @@ def test_sindyc_from_trajectories_recovers_the_vector_field_and_rolls_out():
     rng = np.random.default_rng(3)
     n, h, dt = 12, 40, 0.02
     x, u = _sparse_trajectories(n, h, dt, 3)
-    mdl = BL.fit_sindyc(x, u, dt=dt, degree=2, threshold=0.02, substeps=2)
+    mdl = BL.fit_sindyc(x, u, dt=dt,
+                        options=BL.SindycOptions(degree=2, threshold=0.02, substeps=2))
     pts = rng.uniform(-0.8, 0.8, (50, 2))
     up = rng.uniform(-1, 1, (50, 1))
     got = np.asarray(BL.sindy_rhs(mdl, jnp.asarray(pts, jnp.float32), jnp.asarray(up, jnp.float32)))
@@ -122,7 +123,7 @@ def test_sindyc_from_trajectories_recovers_the_vector_field_and_rolls_out():
     np.testing.assert_allclose(got, _sparse_rhs(pts, up), atol=0.08)
     xh = rollout(mdl, jnp.asarray(x[:, 0], jnp.float32), jnp.asarray(u, jnp.float32))
     assert np.abs(np.asarray(xh) - x).max() < 0.03
-    disc = BL.fit_sindyc(x, u, dt=dt, time="discrete", threshold=1e-4)
+    disc = BL.fit_sindyc(x, u, dt=dt, options=BL.SindycOptions(time="discrete", threshold=1e-4))
     xd = rollout(disc, jnp.asarray(x[:, 0], jnp.float32), jnp.asarray(u, jnp.float32))
     assert np.abs(np.asarray(xd) - x).max() < 0.02
 
@@ -146,7 +147,8 @@ def test_select_sindyc_never_picks_a_diverging_fit(monkeypatch):
 
     def fit(x, u, **kw):
         mdl = real(x, u, **kw)
-        if kw["threshold"] == 0.02 and x.shape[0] < 12:  # a fit that blows up when integrated
+        # a fit that blows up when integrated
+        if kw["options"].threshold == 0.02 and x.shape[0] < 12:
             xi = np.zeros(mdl.params["xi"].shape, np.float32)
             xi[4, 0] = 100.0  # dx1/dt = 100 x1^2 (x1 standardised): finite-time blow-up
             mdl = dataclasses.replace(mdl, params=dict(mdl.params, xi=jnp.asarray(xi)))
@@ -185,15 +187,15 @@ def test_errors():
     with pytest.raises(ValueError, match="rank"):
         BL.fit_dmdc(x, u, rank=0)
     with pytest.raises(ValueError, match="dictionary"):
-        BL.fit_edmdc(x, u, dictionary="fourier")
+        BL.fit_edmdc(x, u, options=BL.EdmdcOptions(dictionary="fourier"))
     with pytest.raises(ValueError, match="degree"):
-        BL.fit_edmdc(x, u, degree=1)
+        BL.fit_edmdc(x, u, options=BL.EdmdcOptions(degree=1))
     with pytest.raises(ValueError, match="n_centers"):
-        BL.fit_edmdc(x, u, dictionary="rbf", n_centers=0)
+        BL.fit_edmdc(x, u, options=BL.EdmdcOptions(dictionary="rbf", n_centers=0))
     with pytest.raises(ValueError, match="time"):
-        BL.fit_sindyc(x, u, time="hybrid")
+        BL.fit_sindyc(x, u, options=BL.SindycOptions(time="hybrid"))
     with pytest.raises(ValueError, match="substeps"):
-        BL.fit_sindyc(x, u, substeps=0)
+        BL.fit_sindyc(x, u, options=BL.SindycOptions(substeps=0))
     with pytest.raises(ValueError, match="kind"):
         BL.fit_baseline("gp", x, u, stride=1, dt=1.0)
     with pytest.raises(ValueError, match="divisible by stride"):
