@@ -24,6 +24,7 @@ import sys
 import time
 from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
 import jax
 from tqdm.auto import tqdm
@@ -151,38 +152,48 @@ def train_processes(configs: Sequence[Config], run_dir: str | Path, launch: Laun
         d.mkdir(parents=True, exist_ok=True)
         c.save(d / LAUNCH_FILE)
     stop = stop if stop is not None else StopFlag()
-    waiting, running, done, told = list(range(len(configs))), {}, {}, set()
     bar = tqdm(total=sum(c.train.steps for c in configs), unit="step", disable=not progress,
                dynamic_ncols=True)
     with graceful_signals(stop):
         try:
-            while waiting or running:
-                while waiting and len(running) < launch.processes and not stop:
-                    i = waiting.pop(0)
-                    with (dirs[i] / LOG_FILE).open("a") as log:
-                        running[i] = subprocess.Popen(_command(dirs[i], launch), stdout=log,
-                                                      stderr=subprocess.STDOUT, env=_env(launch))
-                if stop:
-                    waiting.clear()
-                    for i in set(running) - told:  # each child checkpoints and exits
-                        running[i].send_signal(signal.SIGTERM)
-                        told.add(i)
-                for i, p in list(running.items()):
-                    if p.poll() is not None:
-                        done[i] = p.returncode
-                        del running[i]
-                bar.n = sum(min(_last_step(d), c.train.steps)
-                            for d, c in zip(dirs, configs, strict=True))
-                bar.set_postfix_str(f"{len(running)} running, {len(done)} done", refresh=True)
-                time.sleep(POLL_S if running else 0.0)
+            done = _supervise(dirs, configs, launch, stop, bar)
         finally:
-            for p in running.values():  # an exception here: leave no orphan behind
-                p.send_signal(signal.SIGTERM)
-                p.wait()
             bar.close()
     return [_result(d, done[i], bool(stop), c.train.steps) if i in done
             else RunResult(d, "interrupted", 0, "not started: the sweep was stopped first")
             for i, (d, c) in enumerate(zip(dirs, configs, strict=True))]
+
+
+def _supervise(dirs: list[Path], configs: Sequence[Config], launch: Launch, stop: StopFlag,
+               bar: Any) -> dict[int, int]:
+    """Runs the children until each has ended or, after a stop, each started one has; returns
+    {run index: exit status} of the runs that ran."""
+    waiting, running, done, told = list(range(len(configs))), {}, {}, set()
+    try:
+        while waiting or running:
+            while waiting and len(running) < launch.processes and not stop:
+                i = waiting.pop(0)
+                with (dirs[i] / LOG_FILE).open("a") as log:
+                    running[i] = subprocess.Popen(_command(dirs[i], launch), stdout=log,
+                                                  stderr=subprocess.STDOUT, env=_env(launch))
+            if stop:
+                waiting.clear()
+                for i in set(running) - told:  # each child checkpoints and exits
+                    running[i].send_signal(signal.SIGTERM)
+                    told.add(i)
+            for i, p in list(running.items()):
+                if p.poll() is not None:
+                    done[i] = p.returncode
+                    del running[i]
+            bar.n = sum(min(_last_step(d), c.train.steps)
+                        for d, c in zip(dirs, configs, strict=True))
+            bar.set_postfix_str(f"{len(running)} running, {len(done)} done", refresh=True)
+            time.sleep(POLL_S if running else 0.0)
+    finally:
+        for p in running.values():  # an exception here: leave no orphan behind
+            p.send_signal(signal.SIGTERM)
+            p.wait()
+    return done
 
 
 __all__ = ["LAUNCH_FILE", "LOG_FILE", "Launch", "train_processes"]

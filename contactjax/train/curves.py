@@ -131,17 +131,13 @@ def run_convergence(run_dir: str | Path, tol: float = 0.02,
     if not path.exists():
         raise FileNotFoundError(f"run_dir: no metrics.jsonl in {run_dir}")
     records = read_metrics(path, None)
-    changed = [i for i, r in enumerate(records)
-               if r.get("kind") == "event" and r.get("event") == "heldout_changed"]
-    since = int(records[changed[-1]]["step"]) if changed else None
-    evals = [r for r in records[(changed[-1] + 1 if changed else 0):] if r.get("kind") == "eval"]
-    if not evals:
-        raise ValueError(f"{path}: no eval records (the run evaluated nothing"
-                         + ("" if since is None else
-                            f" since its held-out set changed at step {since}") + ")")
-    t_steps, t_secs = wall_clock(records)
+    evals, since = _judged_evals(records, path)
+    clock = wall_clock(records)
+    t_steps, t_secs = clock
     total_s = float(t_secs[-1]) if len(t_secs) else math.nan
-    last_step = int(t_steps[-1]) if len(t_steps) else 0
+    # the columns every row ends with
+    tail = {"last_step": int(t_steps[-1]) if len(t_steps) else 0,
+            "total_minutes": total_s / 60.0, "heldout_since": since}
     weights = _model_weights(Path(run_dir))
     for r in evals:
         if all(isinstance(r.get(k), int | float) for k in MODEL_TERMS):
@@ -150,37 +146,61 @@ def run_convergence(run_dir: str | Path, tol: float = 0.02,
     for term in (*terms, "model_sum"):
         pts = [(int(r["step"]), float(r[term])) for r in evals
                if isinstance(r.get(term), int | float)]
-        if not pts:
-            continue
-        steps, vals = zip(*pts, strict=True)
-        c = converged_at(steps, vals, tol)
-        at = c["step"]
-        wall = (float(np.interp(at, t_steps, t_secs)) if at is not None and len(t_steps)
-                else None)
-        converged = (None if len(pts) < MIN_EVALS or c["best"] is None
-                     else c["still_improving"] is False and not c["rose"])
-        rows.append({"run": str(run_dir), "term": term, "evals": len(pts),
-                     "converged": converged, "rose": c["rose"], "step": at,
-                     "minutes": None if wall is None else wall / 60.0,
-                     "best": c["best"], "final": c["final"],
-                     "last_step": last_step, "total_minutes": total_s / 60.0,
-                     "heldout_since": since})
+        if pts:
+            rows.append(_term_row(str(run_dir), term, pts, tol, clock, tail))
     model_rows = [r for r in rows if r["term"] in MODEL_TERMS]
     rows.sort(key=lambda r: r["term"] == "model_sum")  # after the terms, before "all"
     if model_rows:
-        flags = [r["converged"] for r in model_rows]
-        done = all(f is True for f in flags)
-        # the last term to converge sets the run's step and time
-        last = max(model_rows, key=lambda r: r["step"]) if done else None
-        rows.append({"run": str(run_dir), "term": "all",
-                     "evals": min(r["evals"] for r in model_rows),
-                     "converged": done if all(f is not None for f in flags) else None,
-                     "rose": any(r["rose"] is True for r in model_rows),
-                     "step": None if last is None else last["step"],
-                     "minutes": None if last is None else last["minutes"],
-                     "best": None, "final": None, "last_step": last_step,
-                     "total_minutes": total_s / 60.0, "heldout_since": since})
+        rows.append(_all_row(str(run_dir), model_rows, tail))
     return rows
+
+
+def _judged_evals(records: list[dict[str, Any]], path: Path
+                  ) -> tuple[list[dict[str, Any]], int | None]:
+    """(the eval records after the last held-out change, that change's step or None).
+
+    Raises:
+      ValueError: there are none.
+    """
+    changed = [i for i, r in enumerate(records)
+               if r.get("kind") == "event" and r.get("event") == "heldout_changed"]
+    since = int(records[changed[-1]]["step"]) if changed else None
+    evals = [r for r in records[(changed[-1] + 1 if changed else 0):] if r.get("kind") == "eval"]
+    if not evals:
+        raise ValueError(f"{path}: no eval records (the run evaluated nothing"
+                         + ("" if since is None else
+                            f" since its held-out set changed at step {since}") + ")")
+    return evals, since
+
+
+def _term_row(run: str, term: str, pts: list[tuple[int, float]], tol: float,
+              clock: tuple[np.ndarray, np.ndarray], tail: dict[str, Any]) -> dict[str, Any]:
+    """The row of one term from its (step, value) evaluations and the run's wall clock."""
+    t_steps, t_secs = clock
+    steps, vals = zip(*pts, strict=True)
+    c = converged_at(steps, vals, tol)
+    at = c["step"]
+    wall = (float(np.interp(at, t_steps, t_secs)) if at is not None and len(t_steps)
+            else None)
+    converged = (None if len(pts) < MIN_EVALS or c["best"] is None
+                 else c["still_improving"] is False and not c["rose"])
+    return {"run": run, "term": term, "evals": len(pts), "converged": converged,
+            "rose": c["rose"], "step": at, "minutes": None if wall is None else wall / 60.0,
+            "best": c["best"], "final": c["final"], **tail}
+
+
+def _all_row(run: str, model_rows: list[dict[str, Any]], tail: dict[str, Any]) -> dict[str, Any]:
+    """The row "all": converged when every MODEL_TERMS row did, at the last of their steps."""
+    flags = [r["converged"] for r in model_rows]
+    done = all(f is True for f in flags)
+    # the last term to converge sets the run's step and time
+    last = max(model_rows, key=lambda r: r["step"]) if done else None
+    return {"run": run, "term": "all", "evals": min(r["evals"] for r in model_rows),
+            "converged": done if all(f is not None for f in flags) else None,
+            "rose": any(r["rose"] is True for r in model_rows),
+            "step": None if last is None else last["step"],
+            "minutes": None if last is None else last["minutes"],
+            "best": None, "final": None, **tail}
 
 
 def _fmt(v: Any) -> str:

@@ -272,6 +272,13 @@ class _Runs:
                 r.status, r.step, r.message = "diverged", step, msg
                 self.logs[i].event(step, "diverged", message=msg)
 
+    def already_at(self, step: int, total_steps: int) -> list[RunResult]:
+        """The results of a fit whose start state is at or past its last step."""
+        for r in self.results:
+            r.status = "finished"
+            r.message = f"already at step {step} >= steps={total_steps}"
+        return self.results
+
     def finish(self, step: int, total_steps: int, stop: StopFlag) -> list[RunResult]:
         for r in self.results:
             if r.status != "running":
@@ -347,18 +354,8 @@ def fit(task: Task, optimizer: Any, state: TrainState, data: FitData, outputs: O
     step = int(np.asarray(state.step).reshape(-1)[0])
     runs = _Runs(task, outputs, sweep, step)
     if step >= cadence.total_steps:
-        for r in runs.results:
-            r.status = "finished"
-            r.message = f"already at step {step} >= steps={cadence.total_steps}"
-        return state, runs.results
-    it = data.stream(step) if data.stream is not None else None
-
-    def next_xs(at: int) -> Any:
-        if it is None:
-            return None
-        n = min(cadence.steps_per_call, cadence.total_steps - at)
-        return parallel.put_steps(_stack_xs([next(it) for _ in range(n)],
-                                            cadence.steps_per_call), programs.mesh)
+        return state, runs.already_at(step, cadence.total_steps)
+    next_xs = _streamed_steps(data, step, cadence, programs.mesh)
 
     # Signals are routed to `stop` from here on, so a SIGTERM during the (long) compile also
     # ends in a clean checkpoint-and-exit after it.
@@ -379,6 +376,22 @@ def fit(task: Task, optimizer: Any, state: TrainState, data: FitData, outputs: O
         finally:
             bar.close()
     return state, runs.finish(step, cadence.total_steps, stop)
+
+
+def _streamed_steps(data: FitData, step: int, cadence: Cadence,
+                    mesh: Any) -> Callable[[int], Any]:
+    """`next_xs(at)`: the stacked, placed batches of the call that starts at step `at`, drawn
+    from `data.stream(step)` (None for every call without a stream)."""
+    it = data.stream(step) if data.stream is not None else None
+
+    def next_xs(at: int) -> Any:
+        if it is None:
+            return None
+        n = min(cadence.steps_per_call, cadence.total_steps - at)
+        return parallel.put_steps(_stack_xs([next(it) for _ in range(n)],
+                                            cadence.steps_per_call), mesh)
+
+    return next_xs
 
 
 @dataclasses.dataclass
