@@ -376,17 +376,8 @@ def run(config: Config, out: str | Path, *, progress: bool = True,
     timings["generate (simulate + render on device)"] = time.perf_counter() - t0
     configs = [config.replace(model=dataclasses.replace(config.model, kind=k))
                for k in MODEL_KINDS]
-    if config.train.schedule == "staged":
-        results = _train_staged(configs, out, pools, progress, stop, timings)
-    else:
-        results = []
-        for cfg in configs:
-            t = time.perf_counter()
-            results.append(trainer.train(cfg, out / cfg.model.kind, pools=pools,
-                                         progress=progress, stop=stop))
-            timings[f"train {cfg.model.kind}"] = time.perf_counter() - t
-            if results[-1].results[0].status != "finished":
-                break
+    train = _train_staged if config.train.schedule == "staged" else _train_one_by_one
+    results = train(configs, out, pools, progress, stop, timings)
     trained = {}
     for cfg, res in zip(configs, results, strict=False):
         if res.results[0].status != "finished":
@@ -400,19 +391,40 @@ def run(config: Config, out: str | Path, *, progress: bool = True,
     records = {k: read_metrics(out / k / "metrics.jsonl", None) for k in MODEL_KINDS}
     plot_losses(out / "loss_curves.png", records)
     timings["total"] = time.perf_counter() - t0
-    summary = {"status": "finished", "message": "", "name": name or out.name,
-               "report": str(out / "report.md"), "device": jax.devices()[0].device_kind,
-               "jax": jax.__version__, "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
-               "command": " ".join(["contactjax", *sys.argv[1:]]) if _from_cli() else None,
-               "commit": commit, "host_cpus": os.cpu_count(),
-               "evaluation": "brief" if evaluation is None else "full",
-               "config": json.loads(config.to_json()), "timings_s": timings,
-               "models": {k: _model_summary(records[k], evals[k]) for k in MODEL_KINDS}}
+    summary = _summary(config, name or out.name, out, commit, evaluation, timings,
+                       {k: _model_summary(records[k], evals[k]) for k in MODEL_KINDS})
     # the shipped models see the same held-out trajectories only when the job simulated its own
     shipped = evaluate_shipped(config, out) if own_pools else []
     summary["shipped"] = [ev.run for ev in shipped]
     _write_report(config, out, summary, evals)
     return summary
+
+
+def _train_one_by_one(configs: list[Config], out: Path, pools: Any, progress: bool,
+                      stop: StopFlag, timings: dict[str, float]) -> list[Any]:
+    """Each kind trained in turn (until one does not finish); their seconds into `timings`."""
+    results = []
+    for cfg in configs:
+        t = time.perf_counter()
+        results.append(trainer.train(cfg, out / cfg.model.kind, pools=pools,
+                                     progress=progress, stop=stop))
+        timings[f"train {cfg.model.kind}"] = time.perf_counter() - t
+        if results[-1].results[0].status != "finished":
+            break
+    return results
+
+
+def _summary(config: Config, name: str, out: Path, commit: str | None,
+             evaluation: EvalConfig | None, timings: dict[str, float],
+             models: dict[str, dict[str, Any]]) -> dict[str, Any]:
+    """summary.json of a finished job, but for its shipped models' evaluations."""
+    return {"status": "finished", "message": "", "name": name,
+            "report": str(out / "report.md"), "device": jax.devices()[0].device_kind,
+            "jax": jax.__version__, "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
+            "command": " ".join(["contactjax", *sys.argv[1:]]) if _from_cli() else None,
+            "commit": commit, "host_cpus": os.cpu_count(),
+            "evaluation": "brief" if evaluation is None else "full",
+            "config": json.loads(config.to_json()), "timings_s": timings, "models": models}
 
 
 def _write_report(config: Config, out: Path, summary: dict[str, Any],
