@@ -1,6 +1,14 @@
 """The package's dependency graph runs one way along the data path (README.md, "Layout"): no
 module imports a later stage, no module takes another package's private names, and no
-modules import each other in a cycle (lazy imports inside functions count)."""
+modules import each other in a cycle (lazy imports inside functions count).
+
+And no function in contactjax/ is longer than 60 lines (from its `def` to its last line,
+docstring included) or takes more than 10 parameters (self, *args and **kwargs count), unless
+the line directly above its `def`, or above its first decorator, is a comment
+
+    # long: <the reason it is not split>
+
+with a reason after the colon."""
 
 from __future__ import annotations
 
@@ -209,6 +217,44 @@ def test_the_readme_layout_names_files_that_exist_and_every_unit():
         assert re.search(rf"`{unit}(/|\.py)", section), f"README's Layout never names {unit}"
 
 
+# ---------------------------------------------------------------------------- function sizes
+
+MAX_LINES = 60  # a function's lines, def to last line, docstring included (decorators not)
+MAX_PARAMS = 10  # every parameter: positional, keyword-only, *args, **kwargs, self
+LONG = re.compile(r"#\s*long:\s*\S")  # "# long: <why>", the reason not empty
+
+
+def _n_params(a: ast.arguments) -> int:
+    return (len(a.posonlyargs) + len(a.args) + len(a.kwonlyargs) + (a.vararg is not None)
+            + (a.kwarg is not None))
+
+
+def oversized(source: str) -> list[tuple[int, str, int, int]]:
+    """(line, name, lines, parameters) of every function of `source` longer than MAX_LINES or
+    with more than MAX_PARAMS parameters whose def (or first decorator) is not directly below
+    a `# long: <why>` comment. Nested functions count on their own."""
+    lines = source.splitlines()
+    out = []
+    for node in ast.walk(ast.parse(source)):
+        if not isinstance(node, ast.FunctionDef | ast.AsyncFunctionDef):
+            continue
+        n, k = node.end_lineno - node.lineno + 1, _n_params(node.args)
+        first = min([node.lineno] + [d.lineno for d in node.decorator_list])
+        if (n > MAX_LINES or k > MAX_PARAMS) and not (first >= 2 and LONG.search(lines[first - 2])):
+            out.append((node.lineno, node.name, n, k))
+    return out
+
+
+def test_no_function_is_longer_than_60_lines_or_takes_more_than_10_parameters():
+    """Issue 33's goal: split a longer function by concern, and group many parameters into a
+    small frozen options object. Where splitting would hurt (one template literal), the line
+    directly above the def (or its first decorator) says why, as `# long: <reason>`."""
+    bad = [f"{path.relative_to(PKG.parent)}:{line} {name}: {n} lines, {k} parameters"
+           for path, _ in _modules() for line, name, n, k in oversized(path.read_text())]
+    assert not bad, ("functions over 60 lines or 10 parameters, with no `# long: <why>` "
+                     "comment directly above the def:\n" + "\n".join(bad))
+
+
 # ---------------------------------------------------------------------------- the checks fail
 
 
@@ -239,3 +285,19 @@ def test_the_cycle_check_catches_a_lazy_import():
         ["contactjax.control.env", "contactjax.control.tasks", "contactjax.control.env"]]
     del trees["contactjax.control.env"]
     assert cycles(import_graph(trees, known)) == []
+
+
+def test_the_size_check_catches_long_and_wide_functions_and_honours_the_reason():
+    body = "".join(f"    x{i} = {i}\n" for i in range(MAX_LINES - 1))  # def + 59 lines: 60
+    src = ("def fits(a, b, c, d, e, f, g, h, i, j):\n" + body
+           + "def long_one():\n" + body + "    return 0\n"
+           + "def wide(a, b, c, d, e, f, g, h, i, *j, k):\n    pass\n"
+           + "# long: one XML template literal\ndef allowed():\n" + body + "    return 0\n"
+           + "# long: a reason above the decorator\n@staticmethod\ndef decorated(a, b, c, d, e,"
+           " f, g, h, i, j, **k):\n    pass\n"
+           + "# long:\ndef no_reason():\n" + body + "    return 0\n"
+           + "class C:\n    def method(self, a, b, c, d, e, f, g, h, i, j):\n        pass\n")
+    found = [(name, n, k) for _, name, n, k in oversized(src)]
+    assert found == [("long_one", MAX_LINES + 1, 0), ("wide", 2, MAX_PARAMS + 1),
+                     ("no_reason", MAX_LINES + 1, 0), ("method", 2, MAX_PARAMS + 1)], found
+
