@@ -356,10 +356,9 @@ def collect(out: Path) -> list[dict]:
         s["complete"] = len(records) == setup["task_config"]["episodes"]
         if setup["model_kind"] not in BASELINES.values():
             oracle = _oracle_successes(found, setup)
-            s["failure_classes"] = diagnose.classify(records, oracle,
-                                                     setup["task_config"]["pos_tol_m"])
-            s["oracle_episodes"] = len(oracle)
             tol = setup["task_config"]["pos_tol_m"]
+            s["failure_classes"] = diagnose.classify(records, oracle, tol)
+            s["oracle_episodes"] = len(oracle)
             s["model_predicted_success"] = sum(
                 1 for r in records
                 if r.get("model_goal_err_m") is not None and r["model_goal_err_m"] <= tol)

@@ -71,9 +71,9 @@ def summarize(records: Sequence[dict], timings: Sequence[dict], setup: dict) -> 
     lo, hi = wilson_interval(k, n)
     ms = [m for t in timings for m in t["plan_ms"]]
     med = float(np.median(ms)) if ms else None
-    cm = lambda key: _stats([None if r[key] is None else 100 * r[key] for r in records])  # noqa
-    cm_of = lambda key: _stats([None if r.get(key) is None else 100 * r[key]  # noqa: E731
-                                for r in records])
+    # metres to cm; a field older episode files lack counts as missing
+    cm = lambda key: _stats([None if r.get(key) is None else 100 * r[key]  # noqa: E731
+                             for r in records])
     return {
         **setup,
         "episodes": n, "successes": k, "success_rate": k / n, "success_rate_ci95": [lo, hi],
@@ -87,8 +87,7 @@ def summarize(records: Sequence[dict], timings: Sequence[dict], setup: dict) -> 
         "time_to_success_s": _stats([r["time_to_success_s"] for r in records]),
         "pred_err": _stats([r["pred_err"] for r in records]),
         # control/diagnose.py's measures (learned models on push tasks; older files lack them)
-        **{f"{k[:-2]}_cm": cm_of(k) for k in DIAGNOSIS},
-
+        **{f"{k[:-2]}_cm": cm(k) for k in DIAGNOSIS},
         "flagged": sum(int(r["status"] != 0) for r in records),
         "plan_ms_per_step": {"median": med,
                              "p90": float(np.percentile(ms, 90)) if ms else None,
